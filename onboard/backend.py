@@ -1,0 +1,107 @@
+"""The backend interface: what the onboard service reads from and writes to a vehicle.
+
+Two implementations: the MuJoCo twin (``onboard/twin``) and hardware drivers. Nothing above
+this interface may know which one it runs on.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flyinghand.shared.rotations import Array
+
+
+class BackendError(RuntimeError):
+    """The backend cannot deliver a measurement or accept a command."""
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One reading of the vehicle's sensors, as the controller will see it."""
+
+    stamp: float
+    """Time of the reading on the onboard clock (s)."""
+    base_pos: Array
+    """(3,) base position in W (m), from motion capture."""
+    base_quat: Array
+    """(4,) base orientation (w, x, y, z)."""
+    base_lin_vel: Array
+    """(3,) base velocity in W (m/s)."""
+    base_ang_vel: Array
+    """(3,) body angular velocity in B (rad/s)."""
+    theta: Array
+    """(4,) joint angles from the encoders (rad)."""
+    gripper: float
+    """Gripper position: 0 open, 1 closed."""
+
+
+@dataclass(frozen=True)
+class CameraImage:
+    camera: str
+    stamp: float
+    """Capture time on the onboard clock (s)."""
+    width: int
+    height: int
+    jpeg: bytes
+    seq: int
+
+
+@dataclass(frozen=True)
+class Actuation:
+    """What the service commands this tick."""
+
+    armed: bool
+    """False stops the rotors (disarmed or e-stop)."""
+    rotor_thrusts: Array
+    """(6,) thrust per rotor (N), after allocation and saturation."""
+    wrench: Array
+    """(6,) body wrench [force; torque] the thrusts realise, for backends that take a wrench."""
+    theta_cmd: Array
+    """(4,) commanded joint angles (rad)."""
+    gripper: float = 0.0
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+def disarmed_actuation(theta_cmd: Array, gripper: float = 0.0) -> Actuation:
+    return Actuation(armed=False, rotor_thrusts=np.zeros(6), wrench=np.zeros(6),
+                     theta_cmd=np.asarray(theta_cmd, dtype=float), gripper=gripper)
+
+
+class Backend(ABC):
+    """Contract: ``connect`` once, then per tick ``read`` -> ``write``; ``close`` at the end."""
+
+    name: str = "backend"
+
+    @abstractmethod
+    def connect(self) -> None:
+        """Open devices; raises BackendError naming the device that failed."""
+
+    @abstractmethod
+    def read(self) -> Measurement:
+        """The newest measurement."""
+
+    @abstractmethod
+    def write(self, actuation: Actuation) -> None:
+        """Send commands; applied until the next write."""
+
+    def read_cameras(self) -> list[CameraImage]:
+        """Frames captured since the last call (newest per camera), JPEG encoded."""
+        return []
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        return ()
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release devices. Safe to call twice."""
+
+    def __enter__(self) -> Backend:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

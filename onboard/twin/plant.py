@@ -1,0 +1,149 @@
+"""The twin's physics: MuJoCo rigid bodies, rotors with lag and ground effect, servo-driven arm.
+
+The arm servos are simulated as real position servos: a motor angle that follows the command
+with a first-order delay beta, driving the link through a stiff gear with a backlash dead zone
+(plus viscous damping). MuJoCo computes the arm's dynamics and its reaction on the base.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from flyinghand.shared.mjcf import build_mjcf
+from flyinghand.shared.rotations import Array
+from flyinghand.shared.vehicle import VehicleParams
+
+
+def _dead_zone(x: Array, half_width: float) -> Array:
+    return np.sign(x) * np.maximum(np.abs(x) - half_width, 0.0)
+
+
+class Plant:
+    def __init__(self, params: VehicleParams, *, base_pos: Array | None = None,
+                 theta0: Array | None = None, timestep: float = 0.002) -> None:
+        self.params = params
+        self.model = mujoco.MjModel.from_xml_string(
+            build_mjcf(params, base_pos=base_pos, timestep=timestep))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.n_rotors = params.rotors.count
+        self._joint_qpos = np.array([m.jnt_qposadr[m.joint(f"j{i + 1}").id] for i in range(4)])
+        self._joint_dof = np.array([m.jnt_dofadr[m.joint(f"j{i + 1}").id] for i in range(4)])
+        self._rotor_sites = [m.site(f"rotor{i}").id for i in range(self.n_rotors)]
+        self._base_body = m.body("base").id
+        self.theta_cmd = np.array(params.arm.theta_default if theta0 is None else theta0, float)
+        self.data.qpos[self._joint_qpos] = self.theta_cmd
+        self.motor_angle = self.theta_cmd.copy()
+        self.gripper = 0.0
+        self.gripper_cmd = 0.0
+        self.wind_force = np.zeros(3)
+        self.armed = False
+        mujoco.mj_forward(m, self.data)
+        self._kp = np.array(params.arm.servo_stiffness)
+        self._tau_max = np.array(params.arm.servo_max_torque)
+        self._beta = np.array(params.arm.servo_time_constant)
+        self._half_play = params.arm.backlash / 2
+        M = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, self.data, M)
+        inertia = M[self._joint_dof, self._joint_dof]
+        self._kv = 2 * params.arm.servo_damping_ratio * np.sqrt(self._kp * inertia)
+
+    # --- state -----------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    @property
+    def base_pos(self) -> Array:
+        return self.data.qpos[0:3].copy()
+
+    @property
+    def base_quat(self) -> Array:
+        return self.data.qpos[3:7].copy()
+
+    @property
+    def base_lin_vel(self) -> Array:
+        return self.data.qvel[0:3].copy()  # world frame for a free joint
+
+    @property
+    def base_ang_vel(self) -> Array:
+        return self.data.qvel[3:6].copy()  # body frame for a free joint
+
+    @property
+    def theta(self) -> Array:
+        return self.data.qpos[self._joint_qpos].copy()
+
+    @property
+    def ee_pos(self) -> Array:
+        return self.data.site("ee").xpos.copy()
+
+    @property
+    def ee_R(self) -> Array:
+        return self.data.site("ee").xmat.reshape(3, 3).copy()
+
+    def set_base_pose(self, pos: Array, quat: Array) -> None:
+        self.data.qpos[0:3] = pos
+        self.data.qpos[3:7] = quat
+        self.data.qvel[:] = 0
+        mujoco.mj_forward(self.model, self.data)
+
+    def settle_rotors(self, thrust: float) -> None:
+        """Spin the rotors up to ``thrust`` instantly (for a hover start)."""
+        self.data.act[: self.n_rotors] = thrust
+        self.data.ctrl[: self.n_rotors] = thrust
+
+    # --- commands --------------------------------------------------------------------------
+    def command(self, *, armed: bool, rotor_thrusts: Array, theta_cmd: Array,
+                gripper: float) -> None:
+        self.armed = armed
+        lo, hi = 0.0, self.params.rotors.thrust_max
+        thrust = np.clip(rotor_thrusts, lo, hi) if armed else np.zeros(self.n_rotors)
+        self.data.ctrl[: self.n_rotors] = thrust
+        lo_q, hi_q = np.array(self.params.arm.theta_min), np.array(self.params.arm.theta_max)
+        self.theta_cmd = np.clip(theta_cmd, lo_q, hi_q)
+        self.gripper_cmd = float(np.clip(gripper, 0.0, 1.0))
+
+    # --- integration -----------------------------------------------------------------------
+    def step(self) -> None:
+        m, d = self.model, self.data
+        dt = m.opt.timestep
+        # Servo: motor angle follows the command with delay beta; the link follows the motor
+        # through the gear's dead zone.
+        self.motor_angle += (self.theta_cmd - self.motor_angle) * (dt / self._beta)
+        q = d.qpos[self._joint_qpos]
+        qd = d.qvel[self._joint_dof]
+        torque = self._kp * _dead_zone(self.motor_angle - q, self._half_play) - self._kv * qd
+        d.ctrl[self.n_rotors:] = np.clip(torque, -self._tau_max, self._tau_max)
+        self.gripper += (self.gripper_cmd - self.gripper) * (dt / 0.15)
+        # External forces: wind on the base, ground-effect thrust gain per rotor.
+        d.qfrc_applied[:] = 0
+        d.xfrc_applied[self._base_body, :3] = self.wind_force
+        d.xfrc_applied[self._base_body, 3:] = 0
+        radius = self.params.rotors.prop_radius
+        for i, site in enumerate(self._rotor_sites):
+            thrust = d.act[i]
+            if thrust <= 0:
+                continue
+            height = max(d.site_xpos[site][2], radius / 2)  # floor at z = 0
+            gain = 1.0 / (1.0 - (radius / (4.0 * height)) ** 2) - 1.0
+            if gain > 1e-4:
+                axis = d.site_xmat[site].reshape(3, 3)[:, 2]
+                mujoco.mj_applyFT(m, d, gain * thrust * axis, np.zeros(3), d.site_xpos[site],
+                                  self._base_body, d.qfrc_applied)
+        mujoco.mj_step(m, d)
+
+    def crashed(self) -> bool:
+        """Anything but the landing-gear feet touching the world, or flipped over."""
+        R = self.data.xmat[self._base_body].reshape(3, 3)
+        if R[2, 2] < 0.3:
+            return True
+        m, d = self.model, self.data
+        for k in range(d.ncon):
+            c = d.contact[k]
+            for g in (c.geom1, c.geom2):
+                name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+                body = m.geom_bodyid[g]
+                if body != 0 and not name.startswith("foot"):
+                    return True
+        return False

@@ -1,0 +1,78 @@
+"""Arm forward kinematics by the DH convention, and the EE pose in the world (paper eq. arm_kin).
+
+T_E^W = T_B^W . T_D^B . T_E^D(theta), with T_E^D the product of the four DH transforms and a
+fixed tool rotation (see ``tool_rotation``).
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+
+from flyinghand.shared.rotations import Array, rot_x, rot_z
+from flyinghand.shared.vehicle import ArmParams
+
+
+def dh_transform(theta: float, d: float, a: float, alpha: float) -> Array:
+    """T_i^{i-1} = Rz(theta) Tz(d) Tx(a) Rx(alpha), standard DH."""
+    T = np.eye(4)
+    T[:3, :3] = rot_z(theta) @ rot_x(alpha)
+    T[:3, 3] = [a * np.cos(theta), a * np.sin(theta), d]
+    return T
+
+
+def base_to_arm(arm: ArmParams) -> Array:
+    """T_D^B: the fixed arm mount."""
+    T = np.eye(4)
+    T[:3, :3] = np.array(arm.R_BD)
+    T[:3, 3] = arm.p_D
+    return T
+
+
+def dh_chain(arm: ArmParams, theta: Array) -> list[Array]:
+    """Frames 0..4 of the DH chain in D (frame 0 is D itself)."""
+    frames = [np.eye(4)]
+    for i in range(arm.n_joints):
+        frames.append(frames[-1] @ dh_transform(float(theta[i]), arm.dh_d[i], arm.dh_a[i],
+                                                arm.dh_alpha[i]))
+    return frames
+
+
+@cache
+def _tool_rotation(arm: ArmParams) -> Array:
+    R_B4 = np.array(arm.R_BD) @ dh_chain(arm, np.array(arm.theta_default))[-1][:3, :3]
+    return R_B4.T
+
+
+def tool_rotation(arm: ArmParams) -> Array:
+    """R_E^4: makes the EE frame world aligned at theta_default with a level base."""
+    return _tool_rotation(arm).copy()
+
+
+def arm_fk(arm: ArmParams, theta: Array) -> Array:
+    """T_E^B: EE pose in the body frame for joint angles theta (4,)."""
+    T = base_to_arm(arm) @ dh_chain(arm, theta)[-1]
+    T[:3, :3] = T[:3, :3] @ _tool_rotation(arm)
+    return T
+
+
+def ee_pose_world(arm: ArmParams, base_pos: Array, base_R: Array, theta: Array) -> Array:
+    """T_E^W from the base pose and joint angles."""
+    T_WB = np.eye(4)
+    T_WB[:3, :3] = base_R
+    T_WB[:3, 3] = base_pos
+    return T_WB @ arm_fk(arm, theta)
+
+
+def arm_jacobian(arm: ArmParams, theta: Array) -> Array:
+    """Geometric Jacobian (6, 4) of the EE in the body frame: rows [linear; angular]."""
+    T_BD = base_to_arm(arm)
+    frames = [T_BD @ F for F in dh_chain(arm, theta)]
+    p_E = frames[-1][:3, 3]
+    J = np.zeros((6, arm.n_joints))
+    for i in range(arm.n_joints):
+        z = frames[i][:3, 2]
+        J[:3, i] = np.cross(z, p_E - frames[i][:3, 3])
+        J[3:, i] = z
+    return J
