@@ -11,6 +11,7 @@ import enum
 from typing import Literal, TypeVar
 
 import msgspec
+import numpy as np
 
 SCHEMA_VERSION = 1
 
@@ -152,7 +153,14 @@ class MessageError(ValueError):
 
 M = TypeVar("M", bound=_Message)
 
-_encoder = msgspec.msgpack.Encoder()
+def _enc_hook(obj: object) -> object:
+    # numpy scalars (np.float64 from array arithmetic) are not msgspec-native.
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+_encoder = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
 _decoders: dict[type, msgspec.msgpack.Decoder] = {}
 
 

@@ -1,17 +1,20 @@
 """Offscreen rendering of the twin's cameras, JPEG encoded.
 
-Each capture renders from a snapshot of the plant's positions into the rig's own MjData, so
-the physics never waits for the renderer. ``threaded=True`` (realtime) renders in a worker
-thread that owns the GL context; a camera whose previous frame is still rendering skips the
-request, so frames never back up. ``threaded=False`` (lockstep) renders inline, deterministic.
-Needs MUJOCO_GL=egl (or osmesa) on a machine with no display.
+Each capture renders from a snapshot of the plant's positions into the renderer's own MjData,
+so the physics never waits for it. With ``separate_process=True`` (realtime) the renderer runs
+in its own process: MuJoCo's renderer and the JPEG encoder hold the GIL, and in a thread they
+stalled the 100 Hz loop by tens of milliseconds. A capture requested while the previous one
+is still rendering is skipped, so frames never back up. ``separate_process=False`` (lockstep)
+renders inline, deterministically. Needs MUJOCO_GL=egl (or osmesa) with no display.
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
-import queue
-import threading
+import time
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
 
 import cv2
 import mujoco
@@ -21,123 +24,168 @@ from flyinghand.onboard.backend import CameraImage
 from flyinghand.shared.rotations import Array
 from flyinghand.shared.vehicle import CameraParams
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 
 class CameraError(RuntimeError):
     """The offscreen renderer could not start or render."""
 
 
-class CameraRig:
-    def __init__(self, model: mujoco.MjModel, cameras: tuple[CameraParams, ...], *,
-                 threaded: bool, jpeg_quality: int = 80) -> None:
-        self.model = model
-        self.cameras = cameras
-        self.threaded = threaded
-        self.jpeg_quality = jpeg_quality
-        self._data = mujoco.MjData(model)
-        self._renderers: dict[str, mujoco.Renderer] = {}
-        self._seq = 0
-        self._lock = threading.Lock()
-        self._latest: dict[str, CameraImage] = {}
-        self._busy = False
-        self._requests: queue.Queue[tuple[Array, Array, float] | None] = queue.Queue(maxsize=1)
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
-        self.render_ms: list[float] = []
-        if threaded:
-            ready = threading.Event()
-            self._thread = threading.Thread(target=self._worker, args=(ready,), daemon=True,
-                                            name="twin-cameras")
-            self._thread.start()
-            ready.wait(30.0)
-            if self._error is not None:
-                raise CameraError(f"camera worker failed to start: {self._error}") from self._error
-        else:
-            self._open()
+@dataclass(frozen=True)
+class RenderedFrame:
+    camera: str
+    stamp: float
+    width: int
+    height: int
+    jpeg: bytes
+    render_ms: float
 
-    def _open(self) -> None:
+
+class _Renderer:
+    def __init__(self, xml: str, cameras: tuple[CameraParams, ...], jpeg_quality: int) -> None:
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        self.cameras = cameras
+        self.quality = jpeg_quality
         try:
-            for cam in self.cameras:
-                self._renderers[cam.name] = mujoco.Renderer(self.model, cam.height, cam.width)
+            self.renderers = {c.name: mujoco.Renderer(self.model, c.height, c.width)
+                              for c in cameras}
         except Exception as exc:  # noqa: BLE001 - GL errors come in many types
             raise CameraError(
-                f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {exc}. "
-                "Install Mesa (libegl1 libegl-mesa0 libgl1-mesa-dri) or pass --no-cameras"
-            ) from exc
+                f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')}: "
+                f"{exc}. Install Mesa (libegl1 libegl-mesa0 libgl1-mesa-dri) or pass "
+                "--no-cameras") from exc
 
-    def _worker(self, ready: threading.Event) -> None:
-        try:
-            self._open()
-        except BaseException as exc:  # noqa: BLE001
-            self._error = exc
-            ready.set()
-            return
-        ready.set()
-        while True:
-            req = self._requests.get()
-            if req is None:
-                break
-            try:
-                self._render(*req)
-            except BaseException as exc:  # noqa: BLE001
-                self._error = exc
-            finally:
-                self._busy = False
-        for r in self._renderers.values():
-            r.close()
-
-    def _render(self, qpos: Array, act: Array, stamp: float) -> None:
-        import time
-
-        d = self._data
+    def render(self, qpos: Array, stamp: float) -> list[RenderedFrame]:
+        d = self.data
         d.qpos[:] = qpos
         mujoco.mj_kinematics(self.model, d)
         mujoco.mj_camlight(self.model, d)
+        frames = []
         for cam in self.cameras:
             t0 = time.perf_counter()
-            r = self._renderers[cam.name]
+            r = self.renderers[cam.name]
             r.update_scene(d, camera=cam.name)
             rgb = r.render()
-            ok, buf = cv2.imencode(".jpg", rgb[:, :, ::-1],
-                                   [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+            ok, buf = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.quality])
             if not ok:
                 raise CameraError(f"JPEG encoding failed for camera {cam.name!r}")
-            self.render_ms.append((time.perf_counter() - t0) * 1e3)
-            with self._lock:
-                self._seq += 1
-                self._latest[cam.name] = CameraImage(cam.name, stamp, cam.width, cam.height,
-                                                     buf.tobytes(), self._seq)
-
-    def capture(self, qpos: Array, act: Array, stamp: float) -> bool:
-        """Request frames of all cameras at this state. False if the worker was still busy."""
-        if self._error is not None:
-            raise CameraError(f"camera rendering failed: {self._error}") from self._error
-        if not self.threaded:
-            self._render(qpos.copy(), act.copy(), stamp)
-            return True
-        if self._busy:
-            return False
-        self._busy = True
-        self._requests.put((qpos.copy(), act.copy(), stamp))
-        return True
-
-    def take(self) -> list[CameraImage]:
-        with self._lock:
-            frames = list(self._latest.values())
-            self._latest.clear()
+            frames.append(RenderedFrame(cam.name, stamp, cam.width, cam.height, buf.tobytes(),
+                                        (time.perf_counter() - t0) * 1e3))
         return frames
 
     def close(self) -> None:
-        if self._thread is not None:
-            self._busy = True
+        for r in self.renderers.values():
+            r.close()
+
+
+def _render_process(conn: Connection, xml: str, cameras: tuple[CameraParams, ...],
+                    quality: int) -> None:
+    # One rendering thread in Mesa's llvmpipe: leave the other core to the control loop.
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        renderer = _Renderer(xml, cameras, quality)
+    except Exception as exc:  # noqa: BLE001
+        conn.send(f"{exc}")
+        return
+    conn.send("ready")
+    while True:
+        try:
+            req = conn.recv()
+        except (EOFError, OSError):
+            break
+        if req is None:
+            break
+        try:
+            conn.send(renderer.render(*req))
+        except Exception as exc:  # noqa: BLE001
+            conn.send(f"render failed: {exc}")
+    renderer.close()
+
+
+class CameraRig:
+    def __init__(self, xml: str, cameras: tuple[CameraParams, ...], *, separate_process: bool,
+                 jpeg_quality: int = 80, start_timeout_s: float = 60.0) -> None:
+        self.cameras = cameras
+        self._seq = 0
+        self._latest: dict[str, CameraImage] = {}
+        self._busy = False
+        self.render_ms: list[float] = []
+        self._inline: _Renderer | None = None
+        self._proc: mp.process.BaseProcess | None = None
+        self._conn: Connection | None = None
+        if not separate_process:
+            self._inline = _Renderer(xml, cameras, jpeg_quality)
+            return
+        ctx = mp.get_context("spawn")  # never fork a process that holds Zenoh or GL state
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_render_process, args=(child, xml, cameras, jpeg_quality),
+                                 daemon=True, name="twin-cameras")
+        self._proc.start()
+        child.close()
+        if not self._conn.poll(start_timeout_s):
+            self.close()
+            raise CameraError(f"camera process did not start within {start_timeout_s} s")
+        hello = self._conn.recv()
+        if hello != "ready":
+            self.close()
+            raise CameraError(f"camera process failed to start: {hello}")
+
+    def _store(self, frames: list[RenderedFrame]) -> None:
+        for f in frames:
+            self._seq += 1
+            self.render_ms.append(f.render_ms)
+            self._latest[f.camera] = CameraImage(f.camera, f.stamp, f.width, f.height, f.jpeg,
+                                                 self._seq)
+
+    def _collect(self) -> None:
+        conn = self._conn
+        if conn is None:
+            return
+        while conn.poll():
             try:
-                self._requests.put(None, timeout=2.0)
-            except queue.Full:
+                result = conn.recv()
+            except (EOFError, OSError) as exc:
+                raise CameraError("camera process died") from exc
+            self._busy = False
+            if isinstance(result, str):
+                raise CameraError(f"camera process: {result}")
+            self._store(result)
+
+    def capture(self, qpos: Array, stamp: float) -> bool:
+        """Request frames of all cameras at this state. False if still busy with the last one."""
+        if self._inline is not None:
+            self._store(self._inline.render(np.array(qpos), stamp))
+            return True
+        self._collect()
+        if self._busy:
+            return False
+        if self._proc is None or not self._proc.is_alive():
+            raise CameraError("camera process is not running")
+        assert self._conn is not None
+        self._conn.send((np.array(qpos), stamp))
+        self._busy = True
+        return True
+
+    def take(self) -> list[CameraImage]:
+        """Frames finished since the last call, newest per camera."""
+        self._collect()
+        frames = list(self._latest.values())
+        self._latest.clear()
+        return frames
+
+    def close(self) -> None:
+        if self._inline is not None:
+            self._inline.close()
+            self._inline = None
+        if self._conn is not None:
+            try:
+                self._conn.send(None)
+            except (OSError, BrokenPipeError):
                 pass
-            self._thread.join(timeout=5.0)
-            self._thread = None
-        else:
-            for r in self._renderers.values():
-                r.close()
-        self._renderers.clear()
+            self._conn.close()
+            self._conn = None
+        if self._proc is not None:
+            self._proc.join(timeout=5.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+            self._proc = None

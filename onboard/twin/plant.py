@@ -23,8 +23,8 @@ class Plant:
     def __init__(self, params: VehicleParams, *, base_pos: Array | None = None,
                  theta0: Array | None = None, timestep: float = 0.002) -> None:
         self.params = params
-        self.model = mujoco.MjModel.from_xml_string(
-            build_mjcf(params, base_pos=base_pos, timestep=timestep))
+        self.xml = build_mjcf(params, base_pos=base_pos, timestep=timestep)
+        self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.n_rotors = params.rotors.count

@@ -39,7 +39,7 @@ class TwinConfig:
     cameras: bool = True
     camera_rate_hz: float = 30.0
     threaded_cameras: bool = True
-    """Render in a worker thread (realtime). Lockstep runs should pass False (deterministic)."""
+    """Render in a separate process (realtime). Lockstep runs pass False: inline, deterministic."""
     physics_dt: float = 0.002
 
 
@@ -79,8 +79,8 @@ class TwinBackend(Backend):
             self.plant.armed = True
             self.plant.data.ctrl[:6] = self.nominal.hover_thrust_per_rotor
         if self.config.cameras and p.cameras:
-            self.rig = CameraRig(self.plant.model, p.cameras,
-                                 threaded=self.config.threaded_cameras)
+            self.rig = CameraRig(self.plant.xml, p.cameras,
+                                 separate_process=self.config.threaded_cameras)
         self._t_offset = self.clock.now() - self.plant.time
         self._record_mocap()
 
@@ -99,7 +99,7 @@ class TwinBackend(Backend):
             if not np.all(np.isfinite(plant.data.qpos)):
                 raise BackendError(f"twin physics diverged at t = {plant.time:.3f} s")
             if self.rig is not None and plant.time + self._t_offset >= self._next_camera:
-                if self.rig.capture(plant.data.qpos, plant.data.act, plant.time + self._t_offset):
+                if self.rig.capture(plant.data.qpos, plant.time + self._t_offset):
                     self._next_camera += 1.0 / self.config.camera_rate_hz
                     # A slow renderer drops frames rather than letting requests pile up.
                     self._next_camera = max(self._next_camera, plant.time + self._t_offset)

@@ -1,0 +1,130 @@
+"""The ground side of the Zenoh link: send EE targets and mode commands, receive what the
+vehicle publishes. Callbacks only store the newest decoded message (and count arrivals), so a
+slow consumer never backs up the network thread.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import zenoh
+
+from flyinghand.shared import messages as msg
+from flyinghand.shared.keys import Keys
+from flyinghand.shared.transport import TransportConfig, open_session
+
+
+@dataclass
+class Stream:
+    """Newest message of one stream plus arrival times (for rates)."""
+
+    latest: object | None = None
+    count: int = 0
+    arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
+    errors: int = 0
+
+    def rate_hz(self, window_s: float = 2.0) -> float:
+        now = time.monotonic()
+        recent = [t for t in list(self.arrivals) if now - t <= window_s]
+        if len(recent) < 2:
+            return 0.0
+        return (len(recent) - 1) / (recent[-1] - recent[0])
+
+
+class VehicleLink:
+    def __init__(self, transport: TransportConfig, keys: Keys = Keys(), *,
+                 source: str = "ground") -> None:
+        self.keys = keys
+        self.source = source
+        self.session = open_session(transport)
+        self._lock = threading.Lock()
+        self.state = Stream()
+        self.telemetry = Stream()
+        self.cameras: dict[str, Stream] = {}
+        self.statuses: deque[msg.Status] = deque(maxlen=1024)
+        self._seq = 0
+        self._target_pub = self.session.declare_publisher(
+            keys.ee_target, congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME, express=True)
+        self._mode_pub = self.session.declare_publisher(
+            keys.mode_cmd, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._subs = [
+            self.session.declare_subscriber(keys.state, self._on(self.state, msg.VehicleState)),
+            self.session.declare_subscriber(keys.telemetry,
+                                            self._on(self.telemetry, msg.Telemetry)),
+            self.session.declare_subscriber(keys.status, self._on_status),
+            self.session.declare_subscriber(keys.cameras, self._on_camera),
+        ]
+        self._t0 = time.monotonic()
+
+    def _on(self, stream: Stream, kind: type):
+        def cb(sample: zenoh.Sample) -> None:
+            try:
+                m = msg.decode(sample.payload.to_bytes(), kind)
+            except msg.MessageError:
+                stream.errors += 1
+                return
+            stream.latest = m
+            stream.count += 1
+            stream.arrivals.append(time.monotonic())
+        return cb
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            self.statuses.append(msg.decode(sample.payload.to_bytes(), msg.Status))
+        except msg.MessageError:
+            pass
+
+    def _on_camera(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            stream = self.cameras.setdefault(name, Stream())
+        self._on(stream, msg.CameraFrame)(sample)
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def send_target(self, ee_pos: tuple[float, float, float],
+                    ee_quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
+                    gripper: float = 0.0) -> int:
+        self._seq += 1
+        self._target_pub.put(msg.encode(msg.EETarget(
+            seq=self._seq, stamp=self.now(), ee_pos=ee_pos, ee_quat=ee_quat, gripper=gripper,
+            source=self.source)))
+        return self._seq
+
+    def send_mode(self, request: msg.ModeRequest) -> int:
+        self._seq += 1
+        self._mode_pub.put(msg.encode(msg.ModeCommand(seq=self._seq, stamp=self.now(),
+                                                      request=request, source=self.source)))
+        return self._seq
+
+    def send_raw(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload)
+
+    def wait_status(self, predicate, timeout: float = 5.0) -> msg.Status | None:
+        """First status (already received or arriving within ``timeout``) matching predicate."""
+        deadline = time.monotonic() + timeout
+        while True:
+            for st in list(self.statuses):
+                if predicate(st):
+                    return st
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.01)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._target_pub.undeclare()
+        self._mode_pub.undeclare()
+        self.session.close()
+
+    def __enter__(self) -> VehicleLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

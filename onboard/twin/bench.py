@@ -1,0 +1,100 @@
+"""``flyinghand bench twin``: physics steps/s, render frames/s per camera, loop jitter."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import mujoco
+import numpy as np
+
+from flyinghand.onboard.baseline import BaselineController
+from flyinghand.onboard.clock import RealtimeClock
+from flyinghand.onboard.service import OnboardService, TickRecord
+from flyinghand.onboard.twin.cameras import CameraRig
+from flyinghand.onboard.twin.plant import Plant
+from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
+from flyinghand.shared.benchreport import percentiles, report
+from flyinghand.shared.messages import Mode
+from flyinghand.shared.transport import TransportConfig, open_session
+from flyinghand.shared.vehicle import load_vehicle_params
+
+
+def _physics(params, steps: int) -> dict[str, float]:
+    plant = Plant(params, base_pos=np.array([0.0, 0.0, 1.4]))
+    plant.settle_rotors(params.hover_thrust_per_rotor)
+    plant.command(armed=True, rotor_thrusts=np.full(6, params.hover_thrust_per_rotor),
+                  theta_cmd=np.array(params.arm.theta_default), gripper=0.0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        plant.step()
+    twin_rate = steps / (time.perf_counter() - t0)
+    m, d = plant.model, plant.data
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(m, d)
+    bare_rate = steps / (time.perf_counter() - t0)
+    return {"physics_steps_per_s": twin_rate, "physics_bare_mj_step_per_s": bare_rate,
+            "physics_realtime_factor": twin_rate * m.opt.timestep}
+
+
+def _render(params, frames: int) -> dict[str, float]:
+    plant = Plant(params, base_pos=np.array([0.0, 0.0, 1.4]))
+    out: dict[str, float] = {}
+    for cam in params.cameras:
+        rig = CameraRig(plant.xml, (cam,), separate_process=False)
+        rig.capture(plant.data.qpos, 0.0)  # warm-up (shader compile)
+        rig.render_ms.clear()
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            rig.capture(plant.data.qpos, 0.0)
+        dt = time.perf_counter() - t0
+        jpeg = rig.take()[0].jpeg
+        rig.close()
+        out[f"render_{cam.name}_{cam.width}x{cam.height}_frames_per_s"] = frames / dt
+        out[f"render_{cam.name}_ms_p50"] = float(np.median(rig.render_ms))
+        out[f"render_{cam.name}_jpeg_kB"] = len(jpeg) / 1e3
+    return out
+
+
+def _loop(params, seconds: float) -> dict[str, float]:
+    clock = RealtimeClock(0.01)
+    backend = TwinBackend(params, clock, TwinConfig(start="hover", threaded_cameras=True))
+    session = open_session(TransportConfig(listen=("tcp/127.0.0.1:0",)))
+    service = OnboardService(params, backend, clock, BaselineController(params),
+                             session=session, initial_mode=Mode.HOVER)
+    periods: list[float] = []
+    ticks: list[float] = []
+
+    def record(rec: TickRecord) -> None:
+        ticks.append(rec.tick_ms)
+
+    service.on_tick.append(record)
+    service.start()
+    last = None
+    frames = 0
+    n = int(seconds / clock.period)
+    try:
+        for _ in range(n):
+            rec = service.tick()
+            if last is not None:
+                periods.append((rec.t - last) * 1e3)
+            last = rec.t
+        frames = service._seq["camera"]
+    finally:
+        service.close()
+        session.close()
+    jitter = np.abs(np.array(periods) - clock.period * 1e3)
+    return {**percentiles(periods, "loop_period", "ms"),
+            **percentiles(jitter, "loop_jitter", "ms"),
+            **percentiles(ticks, "loop_tick_compute", "ms"),
+            "loop_overruns": clock.overruns,
+            "loop_camera_frames_per_s": frames / seconds,
+            "loop_seconds": seconds}
+
+
+def run_bench_twin(args: argparse.Namespace) -> int:
+    params = load_vehicle_params()
+    figures = {**_physics(params, 20000), **_render(params, 60), **_loop(params, args.seconds)}
+    report("twin", figures, args.json)
+    return 0

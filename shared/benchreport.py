@@ -1,0 +1,34 @@
+"""Benchmark reporting: a printed table and the same figures as JSON (units in the key names)."""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+
+import numpy as np
+
+
+def percentiles(values: list[float] | np.ndarray, prefix: str, unit: str) -> dict[str, float]:
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        raise ValueError(f"no samples for {prefix}")
+    return {f"{prefix}_{unit}_p50": float(np.percentile(v, 50)),
+            f"{prefix}_{unit}_p99": float(np.percentile(v, 99)),
+            f"{prefix}_{unit}_max": float(v.max())}
+
+
+def report(name: str, figures: dict[str, float | int | str], json_path: str | None) -> None:
+    width = max(len(k) for k in figures)
+    print(f"\n## flyinghand bench {name}\n")
+    print(f"| {'figure':<{width}} | value |")
+    print(f"|{'-' * (width + 2)}|-------|")
+    for k, v in figures.items():
+        text = f"{v:.3f}" if isinstance(v, float) else str(v)
+        print(f"| {k:<{width}} | {text} |")
+    if json_path:
+        out = {"bench": name, "machine": platform.machine(), "python": platform.python_version(),
+               **figures}
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(out, indent=2) + "\n")
+        print(f"\nwrote {json_path}")

@@ -1,0 +1,50 @@
+from __future__ import annotations
+
+import os
+import socket
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from flyinghand.shared import messages as msg  # noqa: E402
+from flyinghand.shared.keys import Keys  # noqa: E402
+from flyinghand.shared.vehicle import VehicleParams, load_vehicle_params  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def params() -> VehicleParams:
+    return load_vehicle_params()
+
+
+@pytest.fixture
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class InProcessPilot:
+    """Feeds encoded commands into a service exactly as the Zenoh callbacks would."""
+
+    def __init__(self, service, keys: Keys = Keys()) -> None:
+        self.service = service
+        self.keys = keys
+        self.seq = 0
+
+    def target(self, pos, quat=(1.0, 0.0, 0.0, 0.0), gripper=0.0) -> None:
+        self.seq += 1
+        self.service.submit(self.keys.ee_target, msg.encode(msg.EETarget(
+            seq=self.seq, stamp=self.service.clock.now(), ee_pos=tuple(map(float, pos)),
+            ee_quat=tuple(map(float, quat)), gripper=gripper)))
+
+    def mode(self, request: str) -> None:
+        self.seq += 1
+        self.service.submit(self.keys.mode_cmd, msg.encode(msg.ModeCommand(
+            seq=self.seq, stamp=self.service.clock.now(), request=request)))
+
+
+def rmse(errors: list[np.ndarray]) -> float:
+    e = np.asarray(errors)
+    return float(np.sqrt((e**2).sum(axis=1).mean()))
