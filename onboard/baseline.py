@@ -42,6 +42,10 @@ class PIDGains:
     """Integral of the EE position error (FK of measured joints) fed into the IK target (1/s):
     takes out servo sag and backlash offsets the IK cannot see."""
     integral_limit_ee: float = 0.05
+    arm_correction_limit: float = 0.12
+    """The arm only corrects the base's error: the IK target stays within this distance of
+    where theta_ref would put the EE (m). Without it, IK slings the arm at far targets and the
+    reaction throws the base."""
 
 
 class BaselineController(Controller):
@@ -98,6 +102,11 @@ class BaselineController(Controller):
                              -g.integral_limit_ee, g.integral_limit_ee)
         T_WE[:3, :3], T_WE[:3, 3] = reference.ee_R, reference.ee_pos + self._i_ee
         T_BE = np.linalg.solve(T_WB, T_WE)
+        p_nominal = arm_fk(self.params.arm, reference.theta_ref)[:3, 3]
+        offset = T_BE[:3, 3] - p_nominal
+        dist = float(np.linalg.norm(offset))
+        if dist > g.arm_correction_limit:
+            T_BE[:3, 3] = p_nominal + offset * (g.arm_correction_limit / dist)
         self._theta_ik = solve_ik(self.params.arm, T_BE, self._theta_ik,
                                   theta_ref=reference.theta_ref, iterations=3)
         return ControlOutput(wrench=np.concatenate([force_B, torque_B]),

@@ -24,7 +24,7 @@ class Goal:
 
 class ReferenceShaper:
     def __init__(self, *, max_speed: float, max_ang_speed: float,
-                 max_joint_speed: float = 0.8) -> None:
+                 max_joint_speed: float = 0.5) -> None:
         self.max_speed = max_speed
         self.max_ang_speed = max_ang_speed
         self.max_joint_speed = max_joint_speed

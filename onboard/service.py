@@ -306,17 +306,27 @@ class OnboardService:
             base_p, base_R = self._hover_base
             if self._hover_theta is not None and abs(est.base_pos[2] - base_p[2]) < 0.1:
                 self._hover_theta = np.array(arm.theta_default)  # climbed: unfold the arm
-            return self._goal_from_base(base_p, base_R, self._hover_theta)
+            return self._goal_from_base(base_p, base_R, self._posture_step(self._hover_theta, dt))
         if mode is Mode.HOLD:
             return self._hold_goal
         if mode is Mode.LAND:
             floor = self.safety.ground_z + self.params.base.gear_height - 0.05
             self._land_base_z = max(self._land_base_z - self.safety.land_speed * dt, floor)
             base_p = np.array([*self._land_base_xy, self._land_base_z])
-            return self._goal_from_base(base_p, self._land_yaw, np.array(arm.theta_stow))
+            return self._goal_from_base(base_p, self._land_yaw,
+                                        self._posture_step(np.array(arm.theta_stow), dt))
         # DISARMED / ESTOP: the reference follows the vehicle, so arming starts from here.
         self.shaper.reset(Reference(est.ee_pos.copy(), est.ee_R.copy(), est.theta.copy()))
         return Goal(est.ee_pos.copy(), est.ee_R.copy(), est.theta.copy())
+
+    def _posture_step(self, theta_goal: Array, dt: float) -> Array:
+        """Move theta_ref one rate-limited step: base-centric goals (take-off, landing) then
+        ask for an EE pose the arm can reach at that posture, so the arm never whips."""
+        cur = self.shaper.current
+        if cur is None:
+            return theta_goal
+        jstep = self.shaper.max_joint_speed * dt
+        return cur.theta_ref + np.clip(theta_goal - cur.theta_ref, -jstep, jstep)
 
     def _goal_from_base(self, base_p: Array, base_R: Array, theta: Array) -> Goal:
         T = arm_fk(self.params.arm, theta)

@@ -69,7 +69,8 @@ class TwinBackend(Backend):
     # --- Backend ---------------------------------------------------------------------------
     def connect(self) -> None:
         p = self.plant_params
-        self.plant = Plant(p, timestep=self.config.physics_dt)
+        theta0 = p.arm.theta_stow if self.config.start == "ground" else p.arm.theta_default
+        self.plant = Plant(p, timestep=self.config.physics_dt, theta0=np.array(theta0))
         if self.config.start == "hover":
             theta = np.array(self.nominal.arm.theta_default)
             # Place the base so that the nominal model puts the EE at hover_ee, level.

@@ -1,0 +1,159 @@
+"""The onboard service in lockstep with the twin: tracking, failsafes, rejections, e-stop."""
+
+import numpy as np
+import pytest
+from conftest import InProcessPilot, rmse
+
+from flyinghand.onboard.baseline import BaselineController
+from flyinghand.onboard.clock import LockstepClock
+from flyinghand.onboard.service import OnboardService
+from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
+from flyinghand.shared.messages import Mode, StatusCode
+
+HOVER_EE = np.array([0.0, 0.0, 1.3])
+
+
+def _service(params, *, start="hover", seed=0):
+    clock = LockstepClock(0.01)
+    twin = TwinBackend(params, clock, TwinConfig(start=start, cameras=False, seed=seed))
+    svc = OnboardService(params, twin, clock, BaselineController(params),
+                         initial_mode=Mode.HOVER if start == "hover" else Mode.DISARMED)
+    svc.start()
+    return svc, twin, InProcessPilot(svc)
+
+
+def _fly(svc, pilot, twin, target, seconds, statuses=None):
+    errors = []
+    for _ in range(int(round(seconds / svc.clock.period))):
+        goal = target() if callable(target) else target
+        if goal is not None:
+            pilot.target(goal)
+        rec = svc.tick()
+        if statuses is not None:
+            statuses.extend(rec.statuses)
+        if goal is not None:
+            errors.append(twin.true_ee_pos - np.asarray(goal))
+        assert not twin.crashed(), f"crashed at t = {rec.t:.2f} s in {rec.mode}"
+    return errors
+
+
+def _track(svc, pilot, target=HOVER_EE):
+    pilot.target(target)
+    pilot.mode("track")
+    rec = svc.tick()
+    assert svc.mode is Mode.TRACKING, rec.statuses
+
+
+def test_baseline_holds_the_ee_under_5cm_rmse_for_20s(params):
+    svc, twin, pilot = _service(params)
+    _track(svc, pilot)
+    errors = _fly(svc, pilot, twin, HOVER_EE, 20.0)
+    assert rmse(errors) < 0.05
+
+
+def test_a_0p3m_step_does_not_crash_and_settles(params):
+    svc, twin, pilot = _service(params)
+    _track(svc, pilot)
+    _fly(svc, pilot, twin, HOVER_EE, 3.0)
+    step = HOVER_EE + np.array([0.3, 0.0, 0.0])
+    errors = _fly(svc, pilot, twin, step, 6.0)
+    assert np.linalg.norm(errors[-1]) < 0.05
+
+
+def test_stale_target_holds_then_lost_link_lands_and_disarms(params):
+    svc, twin, pilot = _service(params)
+    _track(svc, pilot)
+    _fly(svc, pilot, twin, HOVER_EE, 2.0)
+    statuses = []
+    # The sender goes silent: within target_timeout + a tick the vehicle holds.
+    _fly(svc, pilot, twin, None, svc.safety.target_timeout_s + 0.05, statuses)
+    assert svc.mode is Mode.HOLD
+    assert any(s.code is StatusCode.TARGET_STALE for s in statuses)
+    hold_error = np.linalg.norm(twin.true_ee_pos - HOVER_EE)
+    assert hold_error < 0.05
+    # Still silent past the link timeout: it lands, touches down and stops its rotors.
+    _fly(svc, pilot, twin, None, svc.safety.link_timeout_s, statuses)
+    assert svc.mode is Mode.LAND
+    assert any(s.code is StatusCode.LINK_LOST for s in statuses)
+    _fly(svc, pilot, twin, None, 8.0, statuses)
+    assert svc.mode is Mode.DISARMED
+    assert twin.plant.base_pos[2] < params.base.gear_height + 0.03
+    assert not twin.plant.armed
+
+
+@pytest.mark.parametrize(("payload_kind", "code", "words"), [
+    ("nan", StatusCode.NOT_FINITE, "not finite"),
+    ("outside", StatusCode.OUTSIDE_WORKSPACE, "outside the workspace"),
+    ("garbage", StatusCode.MALFORMED, "not a valid EETarget"),
+])
+def test_bad_targets_are_rejected_and_the_vehicle_keeps_flying(params, payload_kind, code,
+                                                                words):
+    svc, twin, pilot = _service(params)
+    _track(svc, pilot)
+    _fly(svc, pilot, twin, HOVER_EE, 1.0)
+    statuses = []
+    for _ in range(50):
+        pilot.target(HOVER_EE)
+        if payload_kind == "nan":
+            pilot.target((0.0, float("nan"), 1.3))
+        elif payload_kind == "outside":
+            pilot.target((0.0, 0.0, 7.5))
+        else:
+            svc.submit(pilot.keys.ee_target, b"\x93\xa3not a target")
+        statuses.extend(svc.tick().statuses)
+    rejections = [s for s in statuses if not s.accepted]
+    assert len(rejections) == 50
+    assert all(s.code is code and words in s.reason for s in rejections)
+    assert svc.mode is Mode.TRACKING
+    errors = _fly(svc, pilot, twin, HOVER_EE, 1.0)
+    assert max(np.linalg.norm(e) for e in errors) < 0.06
+
+
+def test_estop_latches_until_reset_on_the_ground(params):
+    svc, twin, pilot = _service(params)
+    _track(svc, pilot)
+    pilot.mode("estop")
+    svc.tick()
+    assert svc.mode is Mode.ESTOP
+    assert not twin.plant.armed
+    statuses = []
+    pilot.mode("arm")
+    pilot.mode("reset")  # still falling: refused
+    statuses.extend(svc.tick().statuses)
+    assert svc.mode is Mode.ESTOP
+    assert [s.code for s in statuses] == [StatusCode.ESTOP_LATCHED, StatusCode.TRANSITION_DENIED]
+    for _ in range(300):  # it falls; let it come to rest
+        svc.tick()
+    assert svc.mode is Mode.ESTOP
+    pilot.mode("reset")
+    svc.tick()
+    assert svc.mode is Mode.DISARMED
+
+
+def test_take_off_track_and_land_from_the_ground(params):
+    svc, twin, pilot = _service(params, start="ground")
+    pilot.mode("arm")
+    svc.tick()
+    assert svc.mode is Mode.HOVER
+    # A ground station keeps the link alive by streaming targets (ignored until TRACKING).
+    _fly(svc, pilot, twin, lambda: svc.shaper.current.ee_pos, 8.0)
+    assert svc.mode is Mode.HOVER
+    assert twin.plant.base_pos[2] == pytest.approx(svc.safety.takeoff_base_height, abs=0.05)
+    here = svc.shaper.current.ee_pos.copy()
+    pilot.target(here)
+    pilot.mode("track")
+    svc.tick()
+    goal = here + np.array([0.2, 0.1, 0.1])
+    errors = _fly(svc, pilot, twin, goal, 5.0)
+    assert np.linalg.norm(errors[-1]) < 0.05
+    pilot.mode("land")
+    pilot.target(goal)
+    svc.tick()
+    assert svc.mode is Mode.LAND
+    for _ in range(1200):
+        pilot.target(goal)  # a live link does not stop a landing
+        svc.tick()
+        assert not twin.crashed()
+        if svc.mode is Mode.DISARMED:
+            break
+    assert svc.mode is Mode.DISARMED
