@@ -12,28 +12,46 @@ from flyinghand.shared.vehicle import VehicleParamsError
 def _parser() -> argparse.ArgumentParser:
     from flyinghand.onboard.app import add_onboard_args
 
-    p = argparse.ArgumentParser(prog="flyinghand", description=(
-        "End-effector-centric teleoperation and control for aerial manipulators."))
+    p = argparse.ArgumentParser(
+        prog="flyinghand",
+        description=("End-effector-centric teleoperation and control for aerial manipulators."),
+    )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    onboard = sub.add_parser("onboard", help="run the onboard service (100 Hz control loop)",
-                             description="Run the onboard service on a backend.")
+    onboard = sub.add_parser(
+        "onboard",
+        help="run the onboard service (100 Hz control loop)",
+        description="Run the onboard service on a backend.",
+    )
     add_onboard_args(onboard)
 
-    sim = sub.add_parser("sim", help="run the simulated vehicle (twin + onboard service)",
-                         description="Start the MuJoCo twin with its onboard service. The "
-                         "ground station UI joins it in a later release.")
+    sim = sub.add_parser(
+        "sim",
+        help="run the simulated vehicle (twin + onboard service)",
+        description="Start the MuJoCo twin with its onboard service. The "
+        "ground station UI joins it in a later release.",
+    )
     add_onboard_args(sim)
 
-    bench = sub.add_parser("bench", help="run a benchmark and print its table",
-                           description="Benchmarks print a table; --json writes the figures.")
+    bench = sub.add_parser(
+        "bench",
+        help="run a benchmark and print its table",
+        description="Benchmarks print a table; --json writes the figures.",
+    )
     bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="NAME")
-    twin = bench_sub.add_parser("twin", help="physics steps/s, render frames/s, loop jitter",
-                                description="Physics steps/s, render frames/s per camera at "
-                                "640x480, control-loop period jitter in realtime mode.")
+    twin = bench_sub.add_parser(
+        "twin",
+        help="physics steps/s, render frames/s, loop jitter",
+        description="Physics steps/s, render frames/s per camera at "
+        "640x480, control-loop period jitter in realtime mode.",
+    )
     twin.add_argument("--json", metavar="PATH", help="write the figures as JSON")
-    twin.add_argument("--seconds", type=float, default=20.0,
-                      help="realtime loop duration for the jitter measurement (s)")
+    twin.add_argument(
+        "--seconds",
+        type=float,
+        default=20.0,
+        help="realtime loop duration for the jitter measurement (s)",
+    )
     return p
 
 

@@ -5,13 +5,13 @@ slow consumer never backs up the network thread.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
 
 import zenoh
-
 from flyinghand.shared import messages as msg
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.transport import TransportConfig, open_session
@@ -35,8 +35,9 @@ class Stream:
 
 
 class VehicleLink:
-    def __init__(self, transport: TransportConfig, keys: Keys = Keys(), *,
-                 source: str = "ground") -> None:
+    def __init__(
+        self, transport: TransportConfig, keys: Keys = Keys(), *, source: str = "ground"
+    ) -> None:
         self.keys = keys
         self.source = source
         self.session = open_session(transport)
@@ -47,14 +48,19 @@ class VehicleLink:
         self.statuses: deque[msg.Status] = deque(maxlen=1024)
         self._seq = 0
         self._target_pub = self.session.declare_publisher(
-            keys.ee_target, congestion_control=zenoh.CongestionControl.DROP,
-            priority=zenoh.Priority.REAL_TIME, express=True)
+            keys.ee_target,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
         self._mode_pub = self.session.declare_publisher(
-            keys.mode_cmd, congestion_control=zenoh.CongestionControl.BLOCK)
+            keys.mode_cmd, congestion_control=zenoh.CongestionControl.BLOCK
+        )
         self._subs = [
             self.session.declare_subscriber(keys.state, self._on(self.state, msg.VehicleState)),
-            self.session.declare_subscriber(keys.telemetry,
-                                            self._on(self.telemetry, msg.Telemetry)),
+            self.session.declare_subscriber(
+                keys.telemetry, self._on(self.telemetry, msg.Telemetry)
+            ),
             self.session.declare_subscriber(keys.status, self._on_status),
             self.session.declare_subscriber(keys.cameras, self._on_camera),
         ]
@@ -70,13 +76,12 @@ class VehicleLink:
             stream.latest = m
             stream.count += 1
             stream.arrivals.append(time.monotonic())
+
         return cb
 
     def _on_status(self, sample: zenoh.Sample) -> None:
-        try:
+        with contextlib.suppress(msg.MessageError):
             self.statuses.append(msg.decode(sample.payload.to_bytes(), msg.Status))
-        except msg.MessageError:
-            pass
 
     def _on_camera(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -87,19 +92,36 @@ class VehicleLink:
     def now(self) -> float:
         return time.monotonic() - self._t0
 
-    def send_target(self, ee_pos: tuple[float, float, float],
-                    ee_quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
-                    gripper: float = 0.0) -> int:
+    def send_target(
+        self,
+        ee_pos: tuple[float, float, float],
+        ee_quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
+        gripper: float = 0.0,
+    ) -> int:
         self._seq += 1
-        self._target_pub.put(msg.encode(msg.EETarget(
-            seq=self._seq, stamp=self.now(), ee_pos=ee_pos, ee_quat=ee_quat, gripper=gripper,
-            source=self.source)))
+        self._target_pub.put(
+            msg.encode(
+                msg.EETarget(
+                    seq=self._seq,
+                    stamp=self.now(),
+                    ee_pos=ee_pos,
+                    ee_quat=ee_quat,
+                    gripper=gripper,
+                    source=self.source,
+                )
+            )
+        )
         return self._seq
 
     def send_mode(self, request: msg.ModeRequest) -> int:
         self._seq += 1
-        self._mode_pub.put(msg.encode(msg.ModeCommand(seq=self._seq, stamp=self.now(),
-                                                      request=request, source=self.source)))
+        self._mode_pub.put(
+            msg.encode(
+                msg.ModeCommand(
+                    seq=self._seq, stamp=self.now(), request=request, source=self.source
+                )
+            )
+        )
         return self._seq
 
     def send_raw(self, key: str, payload: bytes) -> None:

@@ -11,11 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import lsq_linear
-
 from flyinghand.shared.rotations import Array
 from flyinghand.shared.rotors import allocation_matrix
 from flyinghand.shared.vehicle import RotorParams
+from scipy.optimize import lsq_linear
 
 # Priority weights on [fx, fy, fz, tx, ty, tz].
 PRIORITY = np.array([1.0, 1.0, 10.0, 8.0, 8.0, 0.5])

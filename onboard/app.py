@@ -21,42 +21,79 @@ CONTROL_PERIOD = 0.01  # 100 Hz
 
 
 def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realtime") -> None:
-    p.add_argument("--backend", choices=["twin"], default="twin",
-                   help="vehicle backend (hardware drivers arrive in a later release)")
-    p.add_argument("--clock", choices=["realtime", "lockstep"], default=default_clock,
-                   help="realtime paces to the wall clock; lockstep runs as fast as it can")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", default=[],
-                   help="Zenoh endpoint to connect to (repeatable)")
+    p.add_argument(
+        "--backend",
+        choices=["twin"],
+        default="twin",
+        help="vehicle backend (hardware drivers arrive in a later release)",
+    )
+    p.add_argument(
+        "--clock",
+        choices=["realtime", "lockstep"],
+        default=default_clock,
+        help="realtime paces to the wall clock; lockstep runs as fast as it can",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        default=[],
+        help="Zenoh endpoint to connect to (repeatable)",
+    )
     p.add_argument("--vehicle-id", default="uam0", help="vehicle id in the key expressions")
-    p.add_argument("--params", type=Path, default=DEFAULT_PARAMS_PATH,
-                   help="vehicle parameter file (TOML)")
+    p.add_argument(
+        "--params", type=Path, default=DEFAULT_PARAMS_PATH, help="vehicle parameter file (TOML)"
+    )
     p.add_argument("--seed", type=int, default=0, help="twin disturbance seed")
-    p.add_argument("--start", choices=["ground", "hover"], default="ground",
-                   help="twin initial condition: disarmed on the ground, or hovering")
+    p.add_argument(
+        "--start",
+        choices=["ground", "hover"],
+        default="ground",
+        help="twin initial condition: disarmed on the ground, or hovering",
+    )
     p.add_argument("--camera-rate", type=float, default=30.0, help="camera frame rate (Hz)")
     p.add_argument("--no-cameras", action="store_true", help="do not render cameras")
-    p.add_argument("--duration", type=float, default=None,
-                   help="stop after this many seconds of onboard time")
+    p.add_argument(
+        "--duration", type=float, default=None, help="stop after this many seconds of onboard time"
+    )
 
 
-def build_service(args: argparse.Namespace, params: VehicleParams | None = None
-                  ) -> OnboardService:
+def build_service(args: argparse.Namespace, params: VehicleParams | None = None) -> OnboardService:
     params = params or load_vehicle_params(args.params)
     if args.camera_rate <= 0:
         raise SystemExit(f"--camera-rate must be > 0, got {args.camera_rate}")
     clock = make_clock(args.clock, CONTROL_PERIOD)
-    backend = TwinBackend(params, clock, TwinConfig(
-        seed=args.seed, start=args.start, cameras=not args.no_cameras,
-        camera_rate_hz=args.camera_rate, threaded_cameras=args.clock == "realtime"))
+    backend = TwinBackend(
+        params,
+        clock,
+        TwinConfig(
+            seed=args.seed,
+            start=args.start,
+            cameras=not args.no_cameras,
+            camera_rate_hz=args.camera_rate,
+            threaded_cameras=args.clock == "realtime",
+        ),
+    )
     controller: Controller = BaselineController(params)
-    transport = TransportConfig(listen=tuple(args.listen or [DEFAULT_ENDPOINT]),
-                                connect=tuple(args.connect))
+    transport = TransportConfig(
+        listen=tuple(args.listen or [DEFAULT_ENDPOINT]), connect=tuple(args.connect)
+    )
     session = open_session(transport)
-    return OnboardService(params, backend, clock, controller, keys=Keys(args.vehicle_id),
-                          session=session,
-                          initial_mode=Mode.HOVER if args.start == "hover" else Mode.DISARMED)
+    return OnboardService(
+        params,
+        backend,
+        clock,
+        controller,
+        keys=Keys(args.vehicle_id),
+        session=session,
+        initial_mode=Mode.HOVER if args.start == "hover" else Mode.DISARMED,
+    )
 
 
 def run_onboard(args: argparse.Namespace) -> int:
@@ -66,8 +103,11 @@ def run_onboard(args: argparse.Namespace) -> int:
     try:
         service.start()
         endpoints = ", ".join(args.listen or [DEFAULT_ENDPOINT])
-        print(f"onboard: {service.backend.name} backend, {args.clock} clock, "
-              f"vehicle '{service.keys.vehicle}', listening on {endpoints}", flush=True)
+        print(
+            f"onboard: {service.backend.name} backend, {args.clock} clock, "
+            f"vehicle '{service.keys.vehicle}', listening on {endpoints}",
+            flush=True,
+        )
         service.run(duration=args.duration)
     except KeyboardInterrupt:
         pass

@@ -10,7 +10,6 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from flyinghand.shared.rotations import Array
 
 
@@ -66,8 +65,13 @@ class Actuation:
 
 
 def disarmed_actuation(theta_cmd: Array, gripper: float = 0.0) -> Actuation:
-    return Actuation(armed=False, rotor_thrusts=np.zeros(6), wrench=np.zeros(6),
-                     theta_cmd=np.asarray(theta_cmd, dtype=float), gripper=gripper)
+    return Actuation(
+        armed=False,
+        rotor_thrusts=np.zeros(6),
+        wrench=np.zeros(6),
+        theta_cmd=np.asarray(theta_cmd, dtype=float),
+        gripper=gripper,
+    )
 
 
 class Backend(ABC):

@@ -11,8 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from flyinghand.onboard.controller import ControlOutput, Controller, Reference
+from flyinghand.onboard.controller import Controller, ControlOutput, Reference
 from flyinghand.onboard.estimator import StateEstimate
 from flyinghand.onboard.ik import solve_ik
 from flyinghand.shared.kinematics import arm_fk
@@ -79,8 +78,9 @@ class BaselineController(Controller):
         # Translation: position P -> velocity PI -> force in W -> body frame.
         v_des = np.clip(np.array(g.kp_pos) * (p_ref - estimate.base_pos), -g.max_vel, g.max_vel)
         e_v = v_des - estimate.base_lin_vel
-        self._i_vel = np.clip(self._i_vel + np.array(g.ki_vel) * e_v * dt,
-                              -g.integral_limit_acc, g.integral_limit_acc)
+        self._i_vel = np.clip(
+            self._i_vel + np.array(g.ki_vel) * e_v * dt, -g.integral_limit_acc, g.integral_limit_acc
+        )
         a_des = np.clip(np.array(g.kp_vel) * e_v + self._i_vel, -g.max_acc, g.max_acc)
         f_W = self.mass * (a_des + np.array([0.0, 0.0, GRAVITY]))
         R = estimate.base_R
@@ -90,16 +90,22 @@ class BaselineController(Controller):
         w_des = np.clip(-np.array(g.kp_att) * e_R, -g.max_rate, g.max_rate)
         w = estimate.base_ang_vel
         e_w = w_des - w
-        self._i_rate = np.clip(self._i_rate + np.array(g.ki_rate) * e_w * dt,
-                               -g.integral_limit_ang, g.integral_limit_ang)
+        self._i_rate = np.clip(
+            self._i_rate + np.array(g.ki_rate) * e_w * dt,
+            -g.integral_limit_ang,
+            g.integral_limit_ang,
+        )
         alpha = np.array(g.kp_rate) * e_w + self._i_rate
         torque_B = self.J @ alpha + np.cross(w, self.J @ w)
         # Arm: IK from the measured base pose to the EE target.
         T_WB = np.eye(4)
         T_WB[:3, :3], T_WB[:3, 3] = R, estimate.base_pos
         T_WE = np.eye(4)
-        self._i_ee = np.clip(self._i_ee + g.ki_ee * (reference.ee_pos - estimate.ee_pos) * dt,
-                             -g.integral_limit_ee, g.integral_limit_ee)
+        self._i_ee = np.clip(
+            self._i_ee + g.ki_ee * (reference.ee_pos - estimate.ee_pos) * dt,
+            -g.integral_limit_ee,
+            g.integral_limit_ee,
+        )
         T_WE[:3, :3], T_WE[:3, 3] = reference.ee_R, reference.ee_pos + self._i_ee
         T_BE = np.linalg.solve(T_WB, T_WE)
         p_nominal = arm_fk(self.params.arm, reference.theta_ref)[:3, 3]
@@ -107,8 +113,11 @@ class BaselineController(Controller):
         dist = float(np.linalg.norm(offset))
         if dist > g.arm_correction_limit:
             T_BE[:3, 3] = p_nominal + offset * (g.arm_correction_limit / dist)
-        self._theta_ik = solve_ik(self.params.arm, T_BE, self._theta_ik,
-                                  theta_ref=reference.theta_ref, iterations=3)
-        return ControlOutput(wrench=np.concatenate([force_B, torque_B]),
-                             theta_cmd=self._theta_ik.copy(),
-                             predicted_ee=reference.ee_pos[None, :].copy())
+        self._theta_ik = solve_ik(
+            self.params.arm, T_BE, self._theta_ik, theta_ref=reference.theta_ref, iterations=3
+        )
+        return ControlOutput(
+            wrench=np.concatenate([force_B, torque_B]),
+            theta_cmd=self._theta_ik.copy(),
+            predicted_ee=reference.ee_pos[None, :].copy(),
+        )

@@ -6,7 +6,6 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from flyinghand.onboard.estimator import StateEstimate
 from flyinghand.shared.rotations import Array
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from flyinghand.onboard.backend import Measurement
 from flyinghand.shared.kinematics import ee_pose_world
 from flyinghand.shared.rotations import Array, quat_to_matrix
@@ -45,8 +44,14 @@ def estimate_state(params: VehicleParams, m: Measurement) -> StateEstimate:
         raise EstimateError(f"measurement base_quat is not a rotation: {m.base_quat.tolist()}")
     R = quat_to_matrix(m.base_quat)
     T = ee_pose_world(params.arm, m.base_pos, R, m.theta)
-    return StateEstimate(stamp=m.stamp, base_pos=np.asarray(m.base_pos, float), base_R=R,
-                         base_lin_vel=np.asarray(m.base_lin_vel, float),
-                         base_ang_vel=np.asarray(m.base_ang_vel, float),
-                         theta=np.asarray(m.theta, float), gripper=m.gripper,
-                         ee_pos=T[:3, 3].copy(), ee_R=T[:3, :3].copy())
+    return StateEstimate(
+        stamp=m.stamp,
+        base_pos=np.asarray(m.base_pos, float),
+        base_R=R,
+        base_lin_vel=np.asarray(m.base_lin_vel, float),
+        base_ang_vel=np.asarray(m.base_ang_vel, float),
+        theta=np.asarray(m.theta, float),
+        gripper=m.gripper,
+        ee_pos=T[:3, 3].copy(),
+        ee_R=T[:3, :3].copy(),
+    )

@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from flyinghand.onboard.controller import Reference
 from flyinghand.shared.rotations import Array, exp_so3, log_so3
 
@@ -23,8 +22,9 @@ class Goal:
 
 
 class ReferenceShaper:
-    def __init__(self, *, max_speed: float, max_ang_speed: float,
-                 max_joint_speed: float = 0.5) -> None:
+    def __init__(
+        self, *, max_speed: float, max_ang_speed: float, max_joint_speed: float = 0.5
+    ) -> None:
         self.max_speed = max_speed
         self.max_ang_speed = max_ang_speed
         self.max_joint_speed = max_joint_speed

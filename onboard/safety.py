@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from flyinghand.shared.messages import EETarget, Mode, ModeRequest, StatusCode
 from flyinghand.shared.rotations import Array
 
@@ -78,56 +77,75 @@ def check_target(target: EETarget, previous: Array | None, cfg: SafetyConfig) ->
     """Validate one EE target against the workspace and the previous accepted position."""
     pos = np.asarray(target.ee_pos, dtype=float)
     quat = np.asarray(target.ee_quat, dtype=float)
-    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))
-            and np.isfinite(target.gripper)):
-        return Verdict(StatusCode.NOT_FINITE,
-                       f"target seq {target.seq} is not finite: ee_pos={list(target.ee_pos)} "
-                       f"ee_quat={list(target.ee_quat)} gripper={target.gripper}")
+    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat)) and np.isfinite(target.gripper)):
+        return Verdict(
+            StatusCode.NOT_FINITE,
+            f"target seq {target.seq} is not finite: ee_pos={list(target.ee_pos)} "
+            f"ee_quat={list(target.ee_quat)} gripper={target.gripper}",
+        )
     norm = float(np.linalg.norm(quat))
     if abs(norm - 1.0) > 1e-3:
-        return Verdict(StatusCode.BAD_QUATERNION,
-                       f"target seq {target.seq}: ee_quat {list(target.ee_quat)} has norm "
-                       f"{norm:.4f}, expected a unit quaternion")
+        return Verdict(
+            StatusCode.BAD_QUATERNION,
+            f"target seq {target.seq}: ee_quat {list(target.ee_quat)} has norm "
+            f"{norm:.4f}, expected a unit quaternion",
+        )
     if not 0.0 <= target.gripper <= 1.0:
-        return Verdict(StatusCode.BAD_GRIPPER,
-                       f"target seq {target.seq}: gripper {target.gripper} outside [0, 1]")
+        return Verdict(
+            StatusCode.BAD_GRIPPER,
+            f"target seq {target.seq}: gripper {target.gripper} outside [0, 1]",
+        )
     lo, hi = np.array(cfg.workspace_lo), np.array(cfg.workspace_hi)
     if np.any(pos < lo) or np.any(pos > hi):
         axis = "xyz"[int(np.argmax(np.maximum(lo - pos, pos - hi)))]
-        return Verdict(StatusCode.OUTSIDE_WORKSPACE,
-                       f"target seq {target.seq}: ee_pos {np.round(pos, 3).tolist()} is outside "
-                       f"the workspace box {list(cfg.workspace_lo)}..{list(cfg.workspace_hi)} "
-                       f"(axis {axis})")
+        return Verdict(
+            StatusCode.OUTSIDE_WORKSPACE,
+            f"target seq {target.seq}: ee_pos {np.round(pos, 3).tolist()} is outside "
+            f"the workspace box {list(cfg.workspace_lo)}..{list(cfg.workspace_hi)} "
+            f"(axis {axis})",
+        )
     if previous is not None:
         jump = float(np.linalg.norm(pos - previous))
         if jump > cfg.max_target_jump_m:
-            return Verdict(StatusCode.JUMP_TOO_LARGE,
-                           f"target seq {target.seq} jumps {jump:.3f} m from the previous one "
-                           f"(limit {cfg.max_target_jump_m} m)")
+            return Verdict(
+                StatusCode.JUMP_TOO_LARGE,
+                f"target seq {target.seq} jumps {jump:.3f} m from the previous one "
+                f"(limit {cfg.max_target_jump_m} m)",
+            )
     return ACCEPT
 
 
-def check_transition(mode: Mode, request: ModeRequest, *, airborne: bool, height: float,
-                     has_fresh_target: bool) -> tuple[Mode | None, Verdict]:
+def check_transition(
+    mode: Mode, request: ModeRequest, *, airborne: bool, height: float, has_fresh_target: bool
+) -> tuple[Mode | None, Verdict]:
     """The next mode for ``request`` in ``mode``, or None with the reason it is denied."""
     if request == "estop":
         return Mode.ESTOP, Verdict(StatusCode.ACCEPTED, "e-stop: rotors stopped, latched")
     if mode is Mode.ESTOP and request != "reset":
-        return None, Verdict(StatusCode.ESTOP_LATCHED,
-                             f"{request!r} refused: e-stop is latched; send 'reset' on the ground")
+        return None, Verdict(
+            StatusCode.ESTOP_LATCHED,
+            f"{request!r} refused: e-stop is latched; send 'reset' on the ground",
+        )
     nxt = TRANSITIONS.get((mode, request))
     if nxt is None:
-        return None, Verdict(StatusCode.TRANSITION_DENIED,
-                             f"{request!r} is not allowed in {mode.value}")
+        return None, Verdict(
+            StatusCode.TRANSITION_DENIED, f"{request!r} is not allowed in {mode.value}"
+        )
     if request in ("reset", "disarm") and airborne:
-        return None, Verdict(StatusCode.TRANSITION_DENIED,
-                             f"{request!r} refused: vehicle is airborne ({height:.2f} m above "
-                             "its landed height); land first")
+        return None, Verdict(
+            StatusCode.TRANSITION_DENIED,
+            f"{request!r} refused: vehicle is airborne ({height:.2f} m above "
+            "its landed height); land first",
+        )
     if request == "arm" and airborne:
-        return None, Verdict(StatusCode.TRANSITION_DENIED,
-                             f"'arm' refused: vehicle is not resting on the ground "
-                             f"({height:.2f} m above its landed height)")
+        return None, Verdict(
+            StatusCode.TRANSITION_DENIED,
+            f"'arm' refused: vehicle is not resting on the ground "
+            f"({height:.2f} m above its landed height)",
+        )
     if request == "track" and not has_fresh_target:
-        return None, Verdict(StatusCode.TRANSITION_DENIED,
-                             "'track' refused: no fresh valid EE target; stream targets first")
+        return None, Verdict(
+            StatusCode.TRANSITION_DENIED,
+            "'track' refused: no fresh valid EE target; stream targets first",
+        )
     return nxt, Verdict(StatusCode.ACCEPTED, f"{mode.value} -> {nxt.value}")

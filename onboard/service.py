@@ -18,14 +18,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
-
 from flyinghand.onboard.allocation import Allocator
 from flyinghand.onboard.backend import Actuation, Backend, disarmed_actuation
 from flyinghand.onboard.clock import Clock
-from flyinghand.onboard.controller import ControlOutput, Controller, Reference
+from flyinghand.onboard.controller import Controller, ControlOutput, Reference
 from flyinghand.onboard.estimator import StateEstimate, estimate_state
 from flyinghand.onboard.reference import Goal, ReferenceShaper
-from flyinghand.onboard.safety import FLYING, SafetyConfig, Verdict, check_target, check_transition
+from flyinghand.onboard.safety import FLYING, SafetyConfig, check_target, check_transition
 from flyinghand.shared import messages as msg
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.kinematics import arm_fk
@@ -53,10 +52,18 @@ class TickRecord:
 
 
 class OnboardService:
-    def __init__(self, params: VehicleParams, backend: Backend, clock: Clock,
-                 controller: Controller, *, safety: SafetyConfig = SafetyConfig(),
-                 keys: Keys = Keys(), session: zenoh.Session | None = None,
-                 initial_mode: Mode = Mode.DISARMED) -> None:
+    def __init__(
+        self,
+        params: VehicleParams,
+        backend: Backend,
+        clock: Clock,
+        controller: Controller,
+        *,
+        safety: SafetyConfig = SafetyConfig(),
+        keys: Keys = Keys(),
+        session: zenoh.Session | None = None,
+        initial_mode: Mode = Mode.DISARMED,
+    ) -> None:
         if initial_mode not in (Mode.DISARMED, Mode.HOVER):
             raise ValueError(f"initial mode must be DISARMED or HOVER, got {initial_mode}")
         self.params = params
@@ -68,8 +75,9 @@ class OnboardService:
         self.session = session
         self.mode = initial_mode
         self.allocator = Allocator(params.rotors)
-        self.shaper = ReferenceShaper(max_speed=safety.max_ref_speed,
-                                      max_ang_speed=safety.max_ref_ang_speed)
+        self.shaper = ReferenceShaper(
+            max_speed=safety.max_ref_speed, max_ang_speed=safety.max_ref_ang_speed
+        )
         self._inbox: deque[tuple[str, bytes, float]] = deque(maxlen=INBOX_SIZE)
         self.dropped_commands = 0
         self._goal: Goal | None = None
@@ -97,16 +105,21 @@ class OnboardService:
         s = self.session
         if s is not None:
             k = self.keys
-            fast = dict(congestion_control=zenoh.CongestionControl.DROP,
-                        priority=zenoh.Priority.REAL_TIME, express=True)
+            fast = dict(
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
+            )
             self._pub["state"] = s.declare_publisher(k.state, **fast)
             self._pub["telemetry"] = s.declare_publisher(k.telemetry, **fast)
             # Rejections and mode changes must not be lost.
             self._pub["status"] = s.declare_publisher(
-                k.status, congestion_control=zenoh.CongestionControl.BLOCK)
+                k.status, congestion_control=zenoh.CongestionControl.BLOCK
+            )
             for cam in self.backend.camera_names:
                 self._pub[f"camera/{cam}"] = s.declare_publisher(
-                    k.camera(cam), congestion_control=zenoh.CongestionControl.DROP)
+                    k.camera(cam), congestion_control=zenoh.CongestionControl.DROP
+                )
             for key in (k.ee_target, k.mode_cmd):
                 self._subs.append(s.declare_subscriber(key, self._on_sample))
             self._token = s.liveliness().declare_token(k.alive)
@@ -169,10 +182,15 @@ class OnboardService:
             output = self.controller.compute(est, ref, dt)
             alloc = self.allocator.allocate(output.wrench)
             saturated = alloc.saturated
-            act = Actuation(armed=True, rotor_thrusts=alloc.thrusts, wrench=alloc.wrench,
-                            theta_cmd=output.theta_cmd, gripper=ref.gripper)
+            act = Actuation(
+                armed=True,
+                rotor_thrusts=alloc.thrusts,
+                wrench=alloc.wrench,
+                theta_cmd=output.theta_cmd,
+                gripper=ref.gripper,
+            )
         else:
-            hold = (est.theta if self.mode is Mode.ESTOP else np.array(self.params.arm.theta_stow))
+            hold = est.theta if self.mode is Mode.ESTOP else np.array(self.params.arm.theta_stow)
             act = disarmed_actuation(hold, ref.gripper)
         self.backend.write(act)
         tick_ms = (time.perf_counter() - t0) * 1e3
@@ -194,8 +212,9 @@ class OnboardService:
             else:
                 self._status(statuses, StatusCode.MALFORMED, f"unexpected key {key!r}", key=key)
 
-    def _handle_target(self, payload: bytes, t_recv: float, est: StateEstimate,
-                       statuses: list[msg.Status]) -> None:
+    def _handle_target(
+        self, payload: bytes, t_recv: float, est: StateEstimate, statuses: list[msg.Status]
+    ) -> None:
         key = self.keys.ee_target
         try:
             target = msg.decode(payload, msg.EETarget)
@@ -211,14 +230,16 @@ class OnboardService:
         verdict = check_target(target, previous, self.safety)
         self._link_time = t_recv
         if not verdict.accepted:
-            self._status(statuses, verdict.code, f"EE target rejected: {verdict.reason}",
-                         key=key, ref=target)
+            self._status(
+                statuses, verdict.code, f"EE target rejected: {verdict.reason}", key=key, ref=target
+            )
             return
         self._target = target
         self._target_time = t_recv
 
-    def _handle_mode(self, payload: bytes, now: float, est: StateEstimate,
-                     statuses: list[msg.Status]) -> None:
+    def _handle_mode(
+        self, payload: bytes, now: float, est: StateEstimate, statuses: list[msg.Status]
+    ) -> None:
         key = self.keys.mode_cmd
         try:
             cmd = msg.decode(payload, msg.ModeCommand)
@@ -229,8 +250,12 @@ class OnboardService:
         self._link_time = now
         height = self._height_above_landed(est)
         nxt, verdict = check_transition(
-            self.mode, cmd.request, airborne=height > 0.08, height=height,
-            has_fresh_target=now - self._target_time <= self.safety.target_timeout_s)
+            self.mode,
+            cmd.request,
+            airborne=height > 0.08,
+            height=height,
+            has_fresh_target=now - self._target_time <= self.safety.target_timeout_s,
+        )
         if nxt is None:
             self._status(statuses, verdict.code, verdict.reason, key=key, ref=cmd)
             return
@@ -252,8 +277,10 @@ class OnboardService:
             self.shaper.reset(Reference(est.ee_pos.copy(), est.ee_R.copy(), est.theta.copy()))
             airborne = self._height_above_landed(est) > 0.08
             base_z = est.base_pos[2] if airborne else self.safety.takeoff_base_height
-            self._hover_base = (np.array([est.base_pos[0], est.base_pos[1], base_z]),
-                                rot_z(yaw_of(est.base_R)))
+            self._hover_base = (
+                np.array([est.base_pos[0], est.base_pos[1], base_z]),
+                rot_z(yaw_of(est.base_R)),
+            )
             self._hover_theta = np.array(arm.theta_default if airborne else arm.theta_stow)
         elif mode is Mode.LAND:
             self._land_base_z = float(est.base_pos[2])
@@ -262,8 +289,9 @@ class OnboardService:
             self._touchdown_since = None
         elif mode is Mode.HOLD and self.shaper.current is not None:
             cur = self.shaper.current
-            self._hold_goal = Goal(cur.ee_pos.copy(), cur.ee_R.copy(),
-                                   np.array(arm.theta_default), cur.gripper)
+            self._hold_goal = Goal(
+                cur.ee_pos.copy(), cur.ee_R.copy(), np.array(arm.theta_default), cur.gripper
+            )
         if prev is not mode:
             log.info("mode %s -> %s (%s)", prev.value, mode.value, reason)
 
@@ -273,20 +301,28 @@ class OnboardService:
             silent = now - self._link_time
             if np.isfinite(self._link_time) and silent > s.link_timeout_s:
                 self._enter(Mode.LAND, est, reason="link lost")
-                self._status(statuses, StatusCode.LINK_LOST,
-                             f"nothing from the ground for {silent:.2f} s (limit "
-                             f"{s.link_timeout_s} s): landing")
+                self._status(
+                    statuses,
+                    StatusCode.LINK_LOST,
+                    f"nothing from the ground for {silent:.2f} s (limit "
+                    f"{s.link_timeout_s} s): landing",
+                )
                 return
         if self.mode is Mode.TRACKING:
             age = now - self._target_time
             if age > s.target_timeout_s:
                 self._enter(Mode.HOLD, est, reason="target stale")
-                self._status(statuses, StatusCode.TARGET_STALE,
-                             f"no EE target for {age:.2f} s (timeout {s.target_timeout_s} s): "
-                             "holding the last safe pose")
+                self._status(
+                    statuses,
+                    StatusCode.TARGET_STALE,
+                    f"no EE target for {age:.2f} s (timeout {s.target_timeout_s} s): "
+                    "holding the last safe pose",
+                )
         if self.mode is Mode.LAND:
-            landed = (self._height_above_landed(est) < 0.04
-                      and float(np.linalg.norm(est.base_lin_vel)) < 0.15)
+            landed = (
+                self._height_above_landed(est) < 0.04
+                and float(np.linalg.norm(est.base_lin_vel)) < 0.15
+            )
             if not landed:
                 self._touchdown_since = None
             elif self._touchdown_since is None:
@@ -300,8 +336,12 @@ class OnboardService:
         mode = self.mode
         if mode is Mode.TRACKING and self._target is not None:
             t = self._target
-            return Goal(np.asarray(t.ee_pos, float), quat_to_matrix(np.asarray(t.ee_quat)),
-                        np.array(arm.theta_default), t.gripper)
+            return Goal(
+                np.asarray(t.ee_pos, float),
+                quat_to_matrix(np.asarray(t.ee_quat)),
+                np.array(arm.theta_default),
+                t.gripper,
+            )
         if mode is Mode.HOVER:
             base_p, base_R = self._hover_base
             if self._hover_theta is not None and abs(est.base_pos[2] - base_p[2]) < 0.1:
@@ -313,8 +353,9 @@ class OnboardService:
             floor = self.safety.ground_z + self.params.base.gear_height - 0.05
             self._land_base_z = max(self._land_base_z - self.safety.land_speed * dt, floor)
             base_p = np.array([*self._land_base_xy, self._land_base_z])
-            return self._goal_from_base(base_p, self._land_yaw,
-                                        self._posture_step(np.array(arm.theta_stow), dt))
+            return self._goal_from_base(
+                base_p, self._land_yaw, self._posture_step(np.array(arm.theta_stow), dt)
+            )
         # DISARMED / ESTOP: the reference follows the vehicle, so arming starts from here.
         self.shaper.reset(Reference(est.ee_pos.copy(), est.ee_R.copy(), est.theta.copy()))
         return Goal(est.ee_pos.copy(), est.ee_R.copy(), est.theta.copy())
@@ -333,14 +374,27 @@ class OnboardService:
         return Goal(base_p + base_R @ T[:3, 3], base_R @ T[:3, :3], theta)
 
     # --- output ----------------------------------------------------------------------------
-    def _status(self, statuses: list[msg.Status], code: StatusCode, reason: str, *,
-                key: str = "", ref: msg.EETarget | msg.ModeCommand | None = None) -> None:
+    def _status(
+        self,
+        statuses: list[msg.Status],
+        code: StatusCode,
+        reason: str,
+        *,
+        key: str = "",
+        ref: msg.EETarget | msg.ModeCommand | None = None,
+    ) -> None:
         self._seq["status"] += 1
-        st = msg.Status(seq=self._seq["status"], stamp=self.clock.now(), code=code,
-                        accepted=code in (StatusCode.ACCEPTED, StatusCode.MODE_CHANGED),
-                        reason=reason, mode=self.mode, ref_key=key,
-                        ref_seq=-1 if ref is None else ref.seq,
-                        ref_stamp=-1.0 if ref is None else ref.stamp)
+        st = msg.Status(
+            seq=self._seq["status"],
+            stamp=self.clock.now(),
+            code=code,
+            accepted=code in (StatusCode.ACCEPTED, StatusCode.MODE_CHANGED),
+            reason=reason,
+            mode=self.mode,
+            ref_key=key,
+            ref_seq=-1 if ref is None else ref.seq,
+            ref_stamp=-1.0 if ref is None else ref.stamp,
+        )
         statuses.append(st)
         if code is not StatusCode.ACCEPTED:
             log.warning("%s: %s", code.value, reason)
@@ -348,44 +402,76 @@ class OnboardService:
         if pub is not None:
             pub.put(msg.encode(st))
 
-    def _publish(self, now: float, est: StateEstimate, ref: Reference,
-                 output: ControlOutput | None, act: Actuation, saturated: bool, tick_ms: float,
-                 period: float) -> None:
+    def _publish(
+        self,
+        now: float,
+        est: StateEstimate,
+        ref: Reference,
+        output: ControlOutput | None,
+        act: Actuation,
+        saturated: bool,
+        tick_ms: float,
+        period: float,
+    ) -> None:
         if not self._pub:
             self.backend.read_cameras()  # nobody to send them to; keep the rig from backing up
             return
         self._seq["state"] += 1
         t = self._target
         state = msg.VehicleState(
-            seq=self._seq["state"], stamp=now, mode=self.mode,
-            base_pos=tuple(est.base_pos), base_quat=tuple(matrix_to_quat(est.base_R)),
-            base_vel=(*est.base_lin_vel, *est.base_ang_vel), theta=tuple(est.theta),
-            ee_pos=tuple(est.ee_pos), ee_quat=tuple(matrix_to_quat(est.ee_R)),
-            gripper=est.gripper, ee_target_pos=tuple(ref.ee_pos),
+            seq=self._seq["state"],
+            stamp=now,
+            mode=self.mode,
+            base_pos=tuple(est.base_pos),
+            base_quat=tuple(matrix_to_quat(est.base_R)),
+            base_vel=(*est.base_lin_vel, *est.base_ang_vel),
+            theta=tuple(est.theta),
+            ee_pos=tuple(est.ee_pos),
+            ee_quat=tuple(matrix_to_quat(est.ee_R)),
+            gripper=est.gripper,
+            ee_target_pos=tuple(ref.ee_pos),
             ee_target_quat=tuple(matrix_to_quat(ref.ee_R)),
             target_ack_seq=-1 if t is None else t.seq,
-            target_ack_stamp=-1.0 if t is None else t.stamp)
+            target_ack_stamp=-1.0 if t is None else t.stamp,
+        )
         self._pub["state"].put(msg.encode(state))
         self._seq["telemetry"] += 1
         zeros6 = (0.0,) * 6
         tel = msg.Telemetry(
-            seq=self._seq["telemetry"], stamp=now, controller=self.controller.name,
-            mode=self.mode, tick_ms=tick_ms, period_ms=period * 1e3,
+            seq=self._seq["telemetry"],
+            stamp=now,
+            controller=self.controller.name,
+            mode=self.mode,
+            tick_ms=tick_ms,
+            period_ms=period * 1e3,
             overruns=self.clock.overruns,
             ee_error_m=float(np.linalg.norm(est.ee_pos - ref.ee_pos)),
-            wrench_cmd=tuple(act.wrench), rotor_thrusts=tuple(act.rotor_thrusts),
-            saturated=saturated, theta_cmd=tuple(act.theta_cmd),
+            wrench_cmd=tuple(act.wrench),
+            rotor_thrusts=tuple(act.rotor_thrusts),
+            saturated=saturated,
+            theta_cmd=tuple(act.theta_cmd),
             l1_wrench=zeros6 if output is None else tuple(output.l1_wrench),
             l1_joint=(0.0,) * 4 if output is None else tuple(output.l1_joint),
             predicted_ee=[] if output is None else [tuple(p) for p in output.predicted_ee],
             target_age_s=-1.0 if t is None else now - self._target_time,
-            solver_status="" if output is None else output.status)
+            solver_status="" if output is None else output.status,
+        )
         self._pub["telemetry"].put(msg.encode(tel))
         for img in self.backend.read_cameras():
             pub = self._pub.get(f"camera/{img.camera}")
             if pub is None:
                 continue
             self._seq["camera"] += 1
-            pub.put(msg.encode(msg.CameraFrame(
-                seq=img.seq, stamp=now, camera=img.camera, width=img.width, height=img.height,
-                jpeg=img.jpeg, capture_stamp=img.stamp)))
+            pub.put(
+                msg.encode(
+                    msg.CameraFrame(
+                        seq=img.seq,
+                        stamp=now,
+                        camera=img.camera,
+                        width=img.width,
+                        height=img.height,
+                        jpeg=img.jpeg,
+                        capture_stamp=img.stamp,
+                    )
+                )
+            )

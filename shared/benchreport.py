@@ -13,9 +13,11 @@ def percentiles(values: list[float] | np.ndarray, prefix: str, unit: str) -> dic
     v = np.asarray(values, dtype=float)
     if v.size == 0:
         raise ValueError(f"no samples for {prefix}")
-    return {f"{prefix}_{unit}_p50": float(np.percentile(v, 50)),
-            f"{prefix}_{unit}_p99": float(np.percentile(v, 99)),
-            f"{prefix}_{unit}_max": float(v.max())}
+    return {
+        f"{prefix}_{unit}_p50": float(np.percentile(v, 50)),
+        f"{prefix}_{unit}_p99": float(np.percentile(v, 99)),
+        f"{prefix}_{unit}_max": float(v.max()),
+    }
 
 
 def report(name: str, figures: dict[str, float | int | str], json_path: str | None) -> None:
@@ -27,8 +29,12 @@ def report(name: str, figures: dict[str, float | int | str], json_path: str | No
         text = f"{v:.3f}" if isinstance(v, float) else str(v)
         print(f"| {k:<{width}} | {text} |")
     if json_path:
-        out = {"bench": name, "machine": platform.machine(), "python": platform.python_version(),
-               **figures}
+        out = {
+            "bench": name,
+            "machine": platform.machine(),
+            "python": platform.python_version(),
+            **figures,
+        }
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(out, indent=2) + "\n")
         print(f"\nwrote {json_path}")

@@ -9,7 +9,6 @@ from __future__ import annotations
 from functools import cache
 
 import numpy as np
-
 from flyinghand.shared.rotations import Array, rot_x, rot_z
 from flyinghand.shared.vehicle import ArmParams
 
@@ -34,8 +33,9 @@ def dh_chain(arm: ArmParams, theta: Array) -> list[Array]:
     """Frames 0..4 of the DH chain in D (frame 0 is D itself)."""
     frames = [np.eye(4)]
     for i in range(arm.n_joints):
-        frames.append(frames[-1] @ dh_transform(float(theta[i]), arm.dh_d[i], arm.dh_a[i],
-                                                arm.dh_alpha[i]))
+        frames.append(
+            frames[-1] @ dh_transform(float(theta[i]), arm.dh_d[i], arm.dh_a[i], arm.dh_alpha[i])
+        )
     return frames
 
 

@@ -43,7 +43,7 @@ class _Message(msgspec.Struct, frozen=True, kw_only=True):
 
 
 class EETarget(_Message, frozen=True, kw_only=True):
-    """A target end-effector pose from a pilot (the one interface between who decides and who flies)."""
+    """A target end-effector pose from a pilot: the one seam between who decides and who flies."""
 
     ee_pos: Vec3
     """p_E^r in the world frame (m)."""
@@ -153,6 +153,7 @@ class MessageError(ValueError):
 
 M = TypeVar("M", bound=_Message)
 
+
 def _enc_hook(obj: object) -> object:
     # numpy scalars (np.float64 from array arithmetic) are not msgspec-native.
     if isinstance(obj, np.generic):
@@ -178,6 +179,7 @@ def decode(payload: bytes, kind: type[M]) -> M:
     except (msgspec.DecodeError, msgspec.ValidationError) as exc:
         raise MessageError(f"not a valid {kind.__name__}: {exc}") from exc
     if msg.schema != SCHEMA_VERSION:
-        raise MessageError(f"{kind.__name__} has schema {msg.schema}, this build speaks "
-                           f"{SCHEMA_VERSION}")
+        raise MessageError(
+            f"{kind.__name__} has schema {msg.schema}, this build speaks {SCHEMA_VERSION}"
+        )
     return msg

@@ -9,7 +9,6 @@ against an independent FK.
 from __future__ import annotations
 
 import numpy as np
-
 from flyinghand.shared.kinematics import tool_rotation
 from flyinghand.shared.rotations import Array, matrix_to_quat, rot_x
 from flyinghand.shared.rotors import rotor_frames
@@ -34,8 +33,10 @@ def _quat(R: Array) -> str:
 def _camera(name: str, pos: tuple[float, float, float], pitch_down: float, fovy: float) -> str:
     # MuJoCo cameras look along -z with +y up; this one looks along the body's +x, pitched down.
     s, c = np.sin(pitch_down), np.cos(pitch_down)
-    return (f'<camera name="{name}" pos="{_v(pos)}" xyaxes="0 -1 0 {s:.9g} 0 {c:.9g}" '
-            f'fovy="{fovy:.6g}"/>')
+    return (
+        f'<camera name="{name}" pos="{_v(pos)}" xyaxes="0 -1 0 {s:.9g} 0 {c:.9g}" '
+        f'fovy="{fovy:.6g}"/>'
+    )
 
 
 def _arm_xml(p: VehicleParams) -> str:
@@ -48,31 +49,41 @@ def _arm_xml(p: VehicleParams) -> str:
             attrs = f'pos="{_v(arm.p_D)}" quat="{_quat(np.array(arm.R_BD))}"'
         else:
             prev = i - 1
-            attrs = (f'pos="{_v([arm.dh_a[prev], 0.0, arm.dh_d[prev]])}" '
-                     f'quat="{_quat(rot_x(arm.dh_alpha[prev]))}"')
+            attrs = (
+                f'pos="{_v([arm.dh_a[prev], 0.0, arm.dh_d[prev]])}" '
+                f'quat="{_quat(rot_x(arm.dh_alpha[prev]))}"'
+            )
         length = float(np.hypot(a, d))
-        geom = (f'<geom name="link{i + 1}" type="capsule" fromto="0 0 0 {_v([a, 0.0, d])}" '
-                f'size="{arm.link_radius[i]}" mass="{arm.link_mass[i]}" rgba=".25 .25 .28 1" '
-                f'{_ARM}/>' if length > 2 * arm.link_radius[i] else
-                f'<geom name="link{i + 1}" type="sphere" size="{arm.link_radius[i] * 1.5}" '
-                f'mass="{arm.link_mass[i]}" rgba=".25 .25 .28 1" {_ARM}/>')
+        geom = (
+            f'<geom name="link{i + 1}" type="capsule" fromto="0 0 0 {_v([a, 0.0, d])}" '
+            f'size="{arm.link_radius[i]}" mass="{arm.link_mass[i]}" rgba=".25 .25 .28 1" '
+            f"{_ARM}/>"
+            if length > 2 * arm.link_radius[i]
+            else f'<geom name="link{i + 1}" type="sphere" size="{arm.link_radius[i] * 1.5}" '
+            f'mass="{arm.link_mass[i]}" rgba=".25 .25 .28 1" {_ARM}/>'
+        )
         xml.append(
             f'<body name="link{i + 1}" {attrs}>'
             f'<joint name="j{i + 1}" type="hinge" axis="0 0 1" '
             f'range="{arm.theta_min[i]} {arm.theta_max[i]}" armature="{arm.armature}" '
             f'damping="0.01"/>{geom}'
             f'<geom type="cylinder" size="{arm.link_radius[i] * 1.4} {arm.link_radius[i] * 1.2}" '
-            f'mass="0" rgba=".1 .3 .6 1" {_VISUAL}/>')
+            f'mass="0" rgba=".1 .3 .6 1" {_VISUAL}/>'
+        )
     n = arm.n_joints - 1
     ee_R = rot_x(arm.dh_alpha[n]) @ tool_rotation(arm)
-    ee = [f'<body name="ee" pos="{_v([arm.dh_a[n], 0.0, arm.dh_d[n]])}" quat="{_quat(ee_R)}">',
-          '<site name="ee" size="0.01" rgba="1 .3 .1 1"/>',
-          f'<geom type="box" size="0.015 0.035 0.01" pos="-0.015 0 0" mass="0" '
-          f'rgba=".8 .8 .8 1" {_VISUAL}/>']
+    ee = [
+        f'<body name="ee" pos="{_v([arm.dh_a[n], 0.0, arm.dh_d[n]])}" quat="{_quat(ee_R)}">',
+        '<site name="ee" size="0.01" rgba="1 .3 .1 1"/>',
+        f'<geom type="box" size="0.015 0.035 0.01" pos="-0.015 0 0" mass="0" '
+        f'rgba=".8 .8 .8 1" {_VISUAL}/>',
+    ]
     half = p.gripper.max_opening / 2
     for side in (1, -1):
-        ee.append(f'<geom type="box" size="0.02 0.004 0.012" pos="0.02 {side * half:.4f} 0" '
-                  f'mass="0" rgba=".8 .5 .1 1" {_ARM}/>')
+        ee.append(
+            f'<geom type="box" size="0.02 0.004 0.012" pos="0.02 {side * half:.4f} 0" '
+            f'mass="0" rgba=".8 .5 .1 1" {_ARM}/>'
+        )
     if "ee" in cams:
         c = cams["ee"]
         ee.append(_camera(c.name, c.pos, c.pitch_down, c.fovy_deg))
@@ -82,26 +93,37 @@ def _arm_xml(p: VehicleParams) -> str:
 
 def _base_xml(p: VehicleParams, base_pos: Array) -> str:
     b, r = p.base, p.rotors
-    pos, rot, spin = rotor_frames(r)
-    xml = [f'<body name="base" pos="{_v(base_pos)}">', '<freejoint name="base_free"/>',
-           f'<inertial pos="{_v(b.com_offset)}" mass="{b.mass}" diaginertia="{_v(b.inertia_diag)}"/>',
-           f'<geom name="body" type="box" size="{_v(b.body_half_extents)}" mass="0" '
-           f'rgba=".15 .15 .17 1" {_BASE}/>',
-           '<site name="imu" size="0.01"/>']
+    pos, rot, _ = rotor_frames(r)
+    xml = [
+        f'<body name="base" pos="{_v(base_pos)}">',
+        '<freejoint name="base_free"/>',
+        f'<inertial pos="{_v(b.com_offset)}" mass="{b.mass}" diaginertia="{_v(b.inertia_diag)}"/>',
+        f'<geom name="body" type="box" size="{_v(b.body_half_extents)}" mass="0" '
+        f'rgba=".15 .15 .17 1" {_BASE}/>',
+        '<site name="imu" size="0.01"/>',
+    ]
     for k in range(3):
         ang = 2 * np.pi * k / 3 + np.pi / 3
         foot = np.array([b.gear_radius * np.cos(ang), b.gear_radius * np.sin(ang), -b.gear_height])
         top = np.array([0.6 * foot[0], 0.6 * foot[1], -b.body_half_extents[2]])
-        xml.append(f'<geom type="capsule" fromto="{_v(top)} {_v(foot)}" size="0.008" mass="0" '
-                   f'rgba=".3 .3 .3 1" {_VISUAL}/>')
-        xml.append(f'<geom name="foot{k}" type="sphere" pos="{_v(foot)}" size="0.015" mass="0" '
-                   f'friction="1 0.01 0.001" {_BASE}/>')
+        xml.append(
+            f'<geom type="capsule" fromto="{_v(top)} {_v(foot)}" size="0.008" mass="0" '
+            f'rgba=".3 .3 .3 1" {_VISUAL}/>'
+        )
+        xml.append(
+            f'<geom name="foot{k}" type="sphere" pos="{_v(foot)}" size="0.015" mass="0" '
+            f'friction="1 0.01 0.001" {_BASE}/>'
+        )
     for i in range(r.count):
-        xml.append(f'<geom type="capsule" fromto="0 0 0 {_v(pos[i])}" size="0.012" mass="0" '
-                   f'rgba=".2 .2 .2 1" {_VISUAL}/>')
+        xml.append(
+            f'<geom type="capsule" fromto="0 0 0 {_v(pos[i])}" size="0.012" mass="0" '
+            f'rgba=".2 .2 .2 1" {_VISUAL}/>'
+        )
         color = ".8 .2 .2 .35" if i in (0, 1) else ".6 .6 .6 .35"
-        xml.append(f'<site name="rotor{i}" pos="{_v(pos[i])}" quat="{_quat(rot[i])}" '
-                   f'type="cylinder" size="{r.prop_radius} 0.004" rgba="{color}"/>')
+        xml.append(
+            f'<site name="rotor{i}" pos="{_v(pos[i])}" quat="{_quat(rot[i])}" '
+            f'type="cylinder" size="{r.prop_radius} 0.004" rgba="{color}"/>'
+        )
     for c in p.cameras:
         if c.body == "base":
             xml.append(_camera(c.name, c.pos, c.pitch_down, c.fovy_deg))
@@ -116,14 +138,17 @@ def _actuators_xml(p: VehicleParams) -> str:
     xml = ["<actuator>"]
     for i in range(r.count):
         # Thrust along the rotor axis plus its drag torque; dyntype filter = first-order lag.
-        xml.append(f'<general name="rotor{i}" site="rotor{i}" '
-                   f'gear="0 0 1 0 0 {spin[i] * r.torque_coefficient:.9g}" dyntype="filter" '
-                   f'dynprm="{r.time_constant}" ctrllimited="true" ctrlrange="0 {r.thrust_max}"/>')
+        xml.append(
+            f'<general name="rotor{i}" site="rotor{i}" '
+            f'gear="0 0 1 0 0 {spin[i] * r.torque_coefficient:.9g}" dyntype="filter" '
+            f'dynprm="{r.time_constant}" ctrllimited="true" ctrlrange="0 {r.thrust_max}"/>'
+        )
     for i in range(arm.n_joints):
         # Torque motors: the servo (delay, backlash, stiffness) runs in the twin's Python loop.
         t = arm.servo_max_torque[i]
-        xml.append(f'<motor name="servo{i + 1}" joint="j{i + 1}" ctrllimited="true" '
-                   f'ctrlrange="{-t} {t}"/>')
+        xml.append(
+            f'<motor name="servo{i + 1}" joint="j{i + 1}" ctrllimited="true" ctrlrange="{-t} {t}"/>'
+        )
     xml.append("</actuator>")
     return "".join(xml)
 
@@ -135,7 +160,7 @@ def _scene_xml() -> str:
         f'<geom name="table" type="box" pos="0.9 0.9 0.35" size="0.4 0.3 0.35" '
         f'rgba=".55 .4 .25 1" {_WORLD}/>'
         f'<geom name="wall" type="box" pos="2.6 0 1.2" size="0.05 2.5 1.2" rgba=".75 .75 .8 1" '
-        f'{_WORLD}/>'
+        f"{_WORLD}/>"
         f'<geom name="marker_red" type="box" pos="0.9 0.8 0.75" size="0.05 0.05 0.05" '
         f'rgba=".9 .1 .1 1" {_WORLD}/>'
         f'<geom name="marker_blue" type="cylinder" pos="1.0 1.05 0.76" size="0.04 0.06" '
@@ -143,8 +168,13 @@ def _scene_xml() -> str:
     )
 
 
-def build_mjcf(params: VehicleParams, *, base_pos: Array | None = None, timestep: float = 0.002,
-               scene: bool = True) -> str:
+def build_mjcf(
+    params: VehicleParams,
+    *,
+    base_pos: Array | None = None,
+    timestep: float = 0.002,
+    scene: bool = True,
+) -> str:
     """MJCF text of the vehicle at ``base_pos`` (default: resting on its gear at the origin)."""
     if base_pos is None:
         base_pos = np.array([0.0, 0.0, params.base.gear_height + 0.015])

@@ -8,7 +8,6 @@ f_i z_i and torque f_i (p_i x z_i + s_i c z_i) about the body origin, c the torq
 from __future__ import annotations
 
 import numpy as np
-
 from flyinghand.shared.rotations import Array, rot_x, rot_z
 from flyinghand.shared.vehicle import RotorParams
 

@@ -36,7 +36,8 @@ def _check_endpoint(endpoint: str) -> str:
     proto, sep, rest = endpoint.partition("/")
     if not sep or proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not rest:
         raise TransportConfigError(
-            f"endpoint {endpoint!r} is not of the form tcp/HOST:PORT (or udp/, tls/, quic/)")
+            f"endpoint {endpoint!r} is not of the form tcp/HOST:PORT (or udp/, tls/, quic/)"
+        )
     return endpoint
 
 

@@ -175,12 +175,23 @@ def load_vehicle_params(path: Path | str = DEFAULT_PARAMS_PATH) -> VehicleParams
 
 def _check(p: VehicleParams, path: Path) -> None:
     n = p.arm.n_joints
-    for name in ("dh_d", "dh_alpha", "theta_min", "theta_max", "theta_default", "theta_stow",
-                 "servo_time_constant", "link_mass", "link_radius", "servo_stiffness",
-                 "servo_max_torque"):
+    for name in (
+        "dh_d",
+        "dh_alpha",
+        "theta_min",
+        "theta_max",
+        "theta_default",
+        "theta_stow",
+        "servo_time_constant",
+        "link_mass",
+        "link_radius",
+        "servo_stiffness",
+        "servo_max_torque",
+    ):
         if len(getattr(p.arm, name)) != n:
-            raise VehicleParamsError(f"{path}: arm.{name} has {len(getattr(p.arm, name))} "
-                                     f"entries, expected {n}")
+            raise VehicleParamsError(
+                f"{path}: arm.{name} has {len(getattr(p.arm, name))} entries, expected {n}"
+            )
     lo, hi = np.array(p.arm.theta_min), np.array(p.arm.theta_max)
     for name in ("theta_default", "theta_stow"):
         q = np.array(getattr(p.arm, name))
@@ -193,7 +204,8 @@ def _check(p: VehicleParams, path: Path) -> None:
     if p.hover_thrust_per_rotor > 0.8 * p.rotors.thrust_max:
         raise VehicleParamsError(
             f"{path}: hover needs {p.hover_thrust_per_rotor:.1f} N per rotor, more than 80 % "
-            f"of thrust_max = {p.rotors.thrust_max} N")
+            f"of thrust_max = {p.rotors.thrust_max} N"
+        )
     if len({c.name for c in p.cameras}) != len(p.cameras):
         raise VehicleParamsError(f"{path}: camera names must be unique")
     for c in p.cameras:

@@ -8,9 +8,9 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from flyinghand.shared import messages as msg  # noqa: E402
-from flyinghand.shared.keys import Keys  # noqa: E402
-from flyinghand.shared.vehicle import VehicleParams, load_vehicle_params  # noqa: E402
+from flyinghand.shared import messages as msg
+from flyinghand.shared.keys import Keys
+from flyinghand.shared.vehicle import VehicleParams, load_vehicle_params
 
 
 @pytest.fixture(scope="session")
@@ -35,14 +35,27 @@ class InProcessPilot:
 
     def target(self, pos, quat=(1.0, 0.0, 0.0, 0.0), gripper=0.0) -> None:
         self.seq += 1
-        self.service.submit(self.keys.ee_target, msg.encode(msg.EETarget(
-            seq=self.seq, stamp=self.service.clock.now(), ee_pos=tuple(map(float, pos)),
-            ee_quat=tuple(map(float, quat)), gripper=gripper)))
+        self.service.submit(
+            self.keys.ee_target,
+            msg.encode(
+                msg.EETarget(
+                    seq=self.seq,
+                    stamp=self.service.clock.now(),
+                    ee_pos=tuple(map(float, pos)),
+                    ee_quat=tuple(map(float, quat)),
+                    gripper=gripper,
+                )
+            ),
+        )
 
     def mode(self, request: str) -> None:
         self.seq += 1
-        self.service.submit(self.keys.mode_cmd, msg.encode(msg.ModeCommand(
-            seq=self.seq, stamp=self.service.clock.now(), request=request)))
+        self.service.submit(
+            self.keys.mode_cmd,
+            msg.encode(
+                msg.ModeCommand(seq=self.seq, stamp=self.service.clock.now(), request=request)
+            ),
+        )
 
 
 def rmse(errors: list[np.ndarray]) -> float:

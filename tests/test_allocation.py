@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-
 from flyinghand.onboard.allocation import Allocator
 from flyinghand.shared.rotors import allocation_matrix
 from flyinghand.shared.vehicle import GRAVITY
@@ -10,7 +9,8 @@ def test_map_is_invertible_and_hover_is_symmetric(params):
     A = allocation_matrix(params.rotors)
     assert np.linalg.cond(A) < 10
     alloc = Allocator(params.rotors).allocate(
-        np.array([0, 0, params.total_mass * GRAVITY, 0, 0, 0]))
+        np.array([0, 0, params.total_mass * GRAVITY, 0, 0, 0])
+    )
     assert not alloc.saturated
     assert np.allclose(alloc.thrusts, params.hover_thrust_per_rotor)
 

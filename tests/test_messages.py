@@ -1,17 +1,16 @@
 import msgspec
 import pytest
-
 from flyinghand.shared import messages as msg
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.transport import TransportConfig, TransportConfigError, zenoh_config
 
 
 def test_round_trip_keeps_every_field():
-    t = msg.EETarget(seq=7, stamp=1.5, ee_pos=(0.1, 0.2, 1.3), ee_quat=(1, 0, 0, 0),
-                     gripper=0.5, source="gizmo")
+    t = msg.EETarget(
+        seq=7, stamp=1.5, ee_pos=(0.1, 0.2, 1.3), ee_quat=(1, 0, 0, 0), gripper=0.5, source="gizmo"
+    )
     assert msg.decode(msg.encode(t), msg.EETarget) == t
-    f = msg.CameraFrame(camera="ee", width=640, height=480, jpeg=b"\xff\xd8abc",
-                        capture_stamp=2.0)
+    f = msg.CameraFrame(camera="ee", width=640, height=480, jpeg=b"\xff\xd8abc", capture_stamp=2.0)
     assert msg.decode(msg.encode(f), msg.CameraFrame).jpeg == b"\xff\xd8abc"
 
 

@@ -2,7 +2,6 @@
 
 import mujoco
 import numpy as np
-
 from flyinghand.shared.kinematics import ee_pose_world
 from flyinghand.shared.mjcf import build_mjcf
 from flyinghand.shared.rotations import quat_to_matrix

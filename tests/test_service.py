@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 from conftest import InProcessPilot, rmse
-
 from flyinghand.onboard.baseline import BaselineController
 from flyinghand.onboard.clock import LockstepClock
 from flyinghand.onboard.service import OnboardService
@@ -16,8 +15,13 @@ HOVER_EE = np.array([0.0, 0.0, 1.3])
 def _service(params, *, start="hover", seed=0):
     clock = LockstepClock(0.01)
     twin = TwinBackend(params, clock, TwinConfig(start=start, cameras=False, seed=seed))
-    svc = OnboardService(params, twin, clock, BaselineController(params),
-                         initial_mode=Mode.HOVER if start == "hover" else Mode.DISARMED)
+    svc = OnboardService(
+        params,
+        twin,
+        clock,
+        BaselineController(params),
+        initial_mode=Mode.HOVER if start == "hover" else Mode.DISARMED,
+    )
     svc.start()
     return svc, twin, InProcessPilot(svc)
 
@@ -81,13 +85,15 @@ def test_stale_target_holds_then_lost_link_lands_and_disarms(params):
     assert not twin.plant.armed
 
 
-@pytest.mark.parametrize(("payload_kind", "code", "words"), [
-    ("nan", StatusCode.NOT_FINITE, "not finite"),
-    ("outside", StatusCode.OUTSIDE_WORKSPACE, "outside the workspace"),
-    ("garbage", StatusCode.MALFORMED, "not a valid EETarget"),
-])
-def test_bad_targets_are_rejected_and_the_vehicle_keeps_flying(params, payload_kind, code,
-                                                                words):
+@pytest.mark.parametrize(
+    ("payload_kind", "code", "words"),
+    [
+        ("nan", StatusCode.NOT_FINITE, "not finite"),
+        ("outside", StatusCode.OUTSIDE_WORKSPACE, "outside the workspace"),
+        ("garbage", StatusCode.MALFORMED, "not a valid EETarget"),
+    ],
+)
+def test_bad_targets_are_rejected_and_the_vehicle_keeps_flying(params, payload_kind, code, words):
     svc, twin, pilot = _service(params)
     _track(svc, pilot)
     _fly(svc, pilot, twin, HOVER_EE, 1.0)

@@ -3,7 +3,6 @@
 import cv2
 import numpy as np
 import pytest
-
 from flyinghand.onboard.backend import Actuation
 from flyinghand.onboard.clock import LockstepClock
 from flyinghand.onboard.twin.disturbances import DisturbanceConfig
@@ -13,14 +12,19 @@ from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 
 def _hover_actuation(params, theta=None):
     f = params.hover_thrust_per_rotor
-    return Actuation(armed=True, rotor_thrusts=np.full(6, f), wrench=np.zeros(6),
-                     theta_cmd=np.array(params.arm.theta_default if theta is None else theta))
+    return Actuation(
+        armed=True,
+        rotor_thrusts=np.full(6, f),
+        wrench=np.zeros(6),
+        theta_cmd=np.array(params.arm.theta_default if theta is None else theta),
+    )
 
 
 def test_resting_on_the_ground_stays_put(params):
     clock = LockstepClock(0.01)
-    twin = TwinBackend(params, clock, TwinConfig(cameras=False,
-                                                 disturbances=DisturbanceConfig.none()))
+    twin = TwinBackend(
+        params, clock, TwinConfig(cameras=False, disturbances=DisturbanceConfig.none())
+    )
     twin.connect()
     z0 = twin.read().base_pos[2]
     zs = []
@@ -34,8 +38,9 @@ def test_resting_on_the_ground_stays_put(params):
 
 def test_rotor_lag_is_first_order_with_the_configured_time_constant(params):
     plant = Plant(params, base_pos=np.array([0, 0, 2.0]))
-    plant.command(armed=True, rotor_thrusts=np.full(6, 10.0), theta_cmd=plant.theta_cmd,
-                  gripper=0.0)
+    plant.command(
+        armed=True, rotor_thrusts=np.full(6, 10.0), theta_cmd=plant.theta_cmd, gripper=0.0
+    )
     tau = params.rotors.time_constant
     steps = int(round(tau / plant.model.opt.timestep))
     for _ in range(steps):
@@ -75,8 +80,11 @@ def test_backlash_leaves_a_dead_zone(params):
 
 def test_hover_thrust_holds_the_nominal_vehicle(params):
     clock = LockstepClock(0.01)
-    twin = TwinBackend(params, clock, TwinConfig(start="hover", cameras=False,
-                                                 disturbances=DisturbanceConfig.none()))
+    twin = TwinBackend(
+        params,
+        clock,
+        TwinConfig(start="hover", cameras=False, disturbances=DisturbanceConfig.none()),
+    )
     twin.connect()
     z0 = twin.read().base_pos[2]
     for _ in range(20):  # 0.2 s open loop
@@ -111,8 +119,9 @@ def test_encoders_are_quantised_and_mocap_is_noisy(params):
 
 def test_cameras_render_640x480_jpeg_at_the_configured_rate(params):
     clock = LockstepClock(0.01)
-    twin = TwinBackend(params, clock, TwinConfig(start="hover", camera_rate_hz=25.0,
-                                                 threaded_cameras=False))
+    twin = TwinBackend(
+        params, clock, TwinConfig(start="hover", camera_rate_hz=25.0, threaded_cameras=False)
+    )
     twin.connect()
     counts = {"base": 0, "ee": 0}
     last = {}

@@ -2,7 +2,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH, VehicleParamsError, load_vehicle_params
 
 
@@ -29,7 +28,8 @@ def test_missing_section_is_named(tmp_path: Path):
 
 def test_wrong_length_is_named(tmp_path: Path):
     text = DEFAULT_PARAMS_PATH.read_text().replace(
-        "dh_d = [0.0, 0.050, 0.0, 0.076]", "dh_d = [0.0, 0.050, 0.0]")
+        "dh_d = [0.0, 0.050, 0.0, 0.076]", "dh_d = [0.0, 0.050, 0.0]"
+    )
     (tmp_path / "v.toml").write_text(text)
     with pytest.raises(VehicleParamsError, match="arm.dh_d has 3 entries, expected 4"):
         load_vehicle_params(tmp_path / "v.toml")
@@ -37,7 +37,8 @@ def test_wrong_length_is_named(tmp_path: Path):
 
 def test_default_pose_outside_limits_is_refused(tmp_path: Path):
     text = DEFAULT_PARAMS_PATH.read_text().replace(
-        "theta_default = [-0.75, 1.2, -0.45, 0.0]", "theta_default = [-0.75, 3.2, -0.45, 0.0]")
+        "theta_default = [-0.75, 1.2, -0.45, 0.0]", "theta_default = [-0.75, 3.2, -0.45, 0.0]"
+    )
     (tmp_path / "v.toml").write_text(text)
     with pytest.raises(VehicleParamsError, match="theta_default .* outside joint limits"):
         load_vehicle_params(tmp_path / "v.toml")

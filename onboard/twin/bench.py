@@ -7,7 +7,6 @@ import time
 
 import mujoco
 import numpy as np
-
 from flyinghand.onboard.baseline import BaselineController
 from flyinghand.onboard.clock import RealtimeClock
 from flyinghand.onboard.service import OnboardService, TickRecord
@@ -23,8 +22,12 @@ from flyinghand.shared.vehicle import load_vehicle_params
 def _physics(params, steps: int) -> dict[str, float]:
     plant = Plant(params, base_pos=np.array([0.0, 0.0, 1.4]))
     plant.settle_rotors(params.hover_thrust_per_rotor)
-    plant.command(armed=True, rotor_thrusts=np.full(6, params.hover_thrust_per_rotor),
-                  theta_cmd=np.array(params.arm.theta_default), gripper=0.0)
+    plant.command(
+        armed=True,
+        rotor_thrusts=np.full(6, params.hover_thrust_per_rotor),
+        theta_cmd=np.array(params.arm.theta_default),
+        gripper=0.0,
+    )
     t0 = time.perf_counter()
     for _ in range(steps):
         plant.step()
@@ -34,8 +37,11 @@ def _physics(params, steps: int) -> dict[str, float]:
     for _ in range(steps):
         mujoco.mj_step(m, d)
     bare_rate = steps / (time.perf_counter() - t0)
-    return {"physics_steps_per_s": twin_rate, "physics_bare_mj_step_per_s": bare_rate,
-            "physics_realtime_factor": twin_rate * m.opt.timestep}
+    return {
+        "physics_steps_per_s": twin_rate,
+        "physics_bare_mj_step_per_s": bare_rate,
+        "physics_realtime_factor": twin_rate * m.opt.timestep,
+    }
 
 
 def _render(params, frames: int) -> dict[str, float]:
@@ -61,8 +67,9 @@ def _loop(params, seconds: float) -> dict[str, float]:
     clock = RealtimeClock(0.01)
     backend = TwinBackend(params, clock, TwinConfig(start="hover", threaded_cameras=True))
     session = open_session(TransportConfig(listen=("tcp/127.0.0.1:0",)))
-    service = OnboardService(params, backend, clock, BaselineController(params),
-                             session=session, initial_mode=Mode.HOVER)
+    service = OnboardService(
+        params, backend, clock, BaselineController(params), session=session, initial_mode=Mode.HOVER
+    )
     periods: list[float] = []
     ticks: list[float] = []
 
@@ -85,12 +92,14 @@ def _loop(params, seconds: float) -> dict[str, float]:
         service.close()
         session.close()
     jitter = np.abs(np.array(periods) - clock.period * 1e3)
-    return {**percentiles(periods, "loop_period", "ms"),
-            **percentiles(jitter, "loop_jitter", "ms"),
-            **percentiles(ticks, "loop_tick_compute", "ms"),
-            "loop_overruns": clock.overruns,
-            "loop_camera_frames_per_s": frames / seconds,
-            "loop_seconds": seconds}
+    return {
+        **percentiles(periods, "loop_period", "ms"),
+        **percentiles(jitter, "loop_jitter", "ms"),
+        **percentiles(ticks, "loop_tick_compute", "ms"),
+        "loop_overruns": clock.overruns,
+        "loop_camera_frames_per_s": frames / seconds,
+        "loop_seconds": seconds,
+    }
 
 
 def run_bench_twin(args: argparse.Namespace) -> int:

@@ -10,6 +10,7 @@ renders inline, deterministically. Needs MUJOCO_GL=egl (or osmesa) with no displ
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import time
@@ -19,7 +20,6 @@ from multiprocessing.connection import Connection
 import cv2
 import mujoco
 import numpy as np
-
 from flyinghand.onboard.backend import CameraImage
 from flyinghand.shared.rotations import Array
 from flyinghand.shared.vehicle import CameraParams
@@ -46,13 +46,15 @@ class _Renderer:
         self.cameras = cameras
         self.quality = jpeg_quality
         try:
-            self.renderers = {c.name: mujoco.Renderer(self.model, c.height, c.width)
-                              for c in cameras}
-        except Exception as exc:  # noqa: BLE001 - GL errors come in many types
+            self.renderers = {
+                c.name: mujoco.Renderer(self.model, c.height, c.width) for c in cameras
+            }
+        except Exception as exc:
             raise CameraError(
                 f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')}: "
                 f"{exc}. Install Mesa (libegl1 libegl-mesa0 libgl1-mesa-dri) or pass "
-                "--no-cameras") from exc
+                "--no-cameras"
+            ) from exc
 
     def render(self, qpos: Array, stamp: float) -> list[RenderedFrame]:
         d = self.data
@@ -65,11 +67,21 @@ class _Renderer:
             r = self.renderers[cam.name]
             r.update_scene(d, camera=cam.name)
             rgb = r.render()
-            ok, buf = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+            ok, buf = cv2.imencode(
+                ".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.quality]
+            )
             if not ok:
                 raise CameraError(f"JPEG encoding failed for camera {cam.name!r}")
-            frames.append(RenderedFrame(cam.name, stamp, cam.width, cam.height, buf.tobytes(),
-                                        (time.perf_counter() - t0) * 1e3))
+            frames.append(
+                RenderedFrame(
+                    cam.name,
+                    stamp,
+                    cam.width,
+                    cam.height,
+                    buf.tobytes(),
+                    (time.perf_counter() - t0) * 1e3,
+                )
+            )
         return frames
 
     def close(self) -> None:
@@ -77,14 +89,15 @@ class _Renderer:
             r.close()
 
 
-def _render_process(conn: Connection, xml: str, cameras: tuple[CameraParams, ...],
-                    quality: int) -> None:
+def _render_process(
+    conn: Connection, xml: str, cameras: tuple[CameraParams, ...], quality: int
+) -> None:
     # One rendering thread in Mesa's llvmpipe: leave the other core to the control loop.
     os.environ.setdefault("LP_NUM_THREADS", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         renderer = _Renderer(xml, cameras, quality)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         conn.send(f"{exc}")
         return
     conn.send("ready")
@@ -97,14 +110,21 @@ def _render_process(conn: Connection, xml: str, cameras: tuple[CameraParams, ...
             break
         try:
             conn.send(renderer.render(*req))
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             conn.send(f"render failed: {exc}")
     renderer.close()
 
 
 class CameraRig:
-    def __init__(self, xml: str, cameras: tuple[CameraParams, ...], *, separate_process: bool,
-                 jpeg_quality: int = 80, start_timeout_s: float = 60.0) -> None:
+    def __init__(
+        self,
+        xml: str,
+        cameras: tuple[CameraParams, ...],
+        *,
+        separate_process: bool,
+        jpeg_quality: int = 80,
+        start_timeout_s: float = 60.0,
+    ) -> None:
         self.cameras = cameras
         self._seq = 0
         self._latest: dict[str, CameraImage] = {}
@@ -118,8 +138,12 @@ class CameraRig:
             return
         ctx = mp.get_context("spawn")  # never fork a process that holds Zenoh or GL state
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_render_process, args=(child, xml, cameras, jpeg_quality),
-                                 daemon=True, name="twin-cameras")
+        self._proc = ctx.Process(
+            target=_render_process,
+            args=(child, xml, cameras, jpeg_quality),
+            daemon=True,
+            name="twin-cameras",
+        )
         self._proc.start()
         child.close()
         if not self._conn.poll(start_timeout_s):
@@ -134,8 +158,9 @@ class CameraRig:
         for f in frames:
             self._seq += 1
             self.render_ms.append(f.render_ms)
-            self._latest[f.camera] = CameraImage(f.camera, f.stamp, f.width, f.height, f.jpeg,
-                                                 self._seq)
+            self._latest[f.camera] = CameraImage(
+                f.camera, f.stamp, f.width, f.height, f.jpeg, self._seq
+            )
 
     def _collect(self) -> None:
         conn = self._conn
@@ -178,10 +203,8 @@ class CameraRig:
             self._inline.close()
             self._inline = None
         if self._conn is not None:
-            try:
+            with contextlib.suppress(OSError):
                 self._conn.send(None)
-            except (OSError, BrokenPipeError):
-                pass
             self._conn.close()
             self._conn = None
         if self._proc is not None:

@@ -12,7 +12,6 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-
 from flyinghand.shared.rotations import Array
 from flyinghand.shared.vehicle import VehicleParams
 
@@ -46,17 +45,29 @@ class DisturbanceConfig:
     @classmethod
     def none(cls) -> DisturbanceConfig:
         """No disturbance at all: the plant equals the model and sensors are perfect."""
-        return cls(mass_scale=0.0, inertia_scale=0.0, com_offset_m=(0.0, 0.0), dh_offset_m=0.0,
-                   servo_delay_scale=0.0, wind_mean_n=0.0, wind_gust_std_n=0.0,
-                   mocap_pos_noise_m=0.0, mocap_rot_noise_rad=0.0, mocap_latency_s=(0.0, 0.0),
-                   vel_noise_mps=0.0, gyro_noise_rps=0.0, encoder_quantisation=False)
+        return cls(
+            mass_scale=0.0,
+            inertia_scale=0.0,
+            com_offset_m=(0.0, 0.0),
+            dh_offset_m=0.0,
+            servo_delay_scale=0.0,
+            wind_mean_n=0.0,
+            wind_gust_std_n=0.0,
+            mocap_pos_noise_m=0.0,
+            mocap_rot_noise_rad=0.0,
+            mocap_latency_s=(0.0, 0.0),
+            vel_noise_mps=0.0,
+            gyro_noise_rps=0.0,
+            encoder_quantisation=False,
+        )
 
 
 DEFAULT_SEED = 0
 
 
-def perturb_params(params: VehicleParams, cfg: DisturbanceConfig,
-                   rng: np.random.Generator) -> VehicleParams:
+def perturb_params(
+    params: VehicleParams, cfg: DisturbanceConfig, rng: np.random.Generator
+) -> VehicleParams:
     """The plant's parameters: the nominal vehicle with seeded model mismatch."""
     b, a = params.base, params.arm
     u = lambda s, n=None: rng.uniform(-s, s, n)  # noqa: E731
@@ -64,15 +75,20 @@ def perturb_params(params: VehicleParams, cfg: DisturbanceConfig,
     direction /= np.linalg.norm(direction)
     com = direction * rng.uniform(*cfg.com_offset_m)
     base = dataclasses.replace(
-        b, mass=b.mass * (1 + u(cfg.mass_scale)),
+        b,
+        mass=b.mass * (1 + u(cfg.mass_scale)),
         inertia_diag=tuple(np.array(b.inertia_diag) * (1 + u(cfg.inertia_scale, 3))),
-        com_offset=tuple(com))
+        com_offset=tuple(com),
+    )
     n = a.n_joints
     arm = dataclasses.replace(
-        a, dh_a=tuple(np.array(a.dh_a) + u(cfg.dh_offset_m, n)),
+        a,
+        dh_a=tuple(np.array(a.dh_a) + u(cfg.dh_offset_m, n)),
         dh_d=tuple(np.array(a.dh_d) + u(cfg.dh_offset_m, n)),
-        servo_time_constant=tuple(np.array(a.servo_time_constant)
-                                  * (1 + u(cfg.servo_delay_scale, n))))
+        servo_time_constant=tuple(
+            np.array(a.servo_time_constant) * (1 + u(cfg.servo_delay_scale, n))
+        ),
+    )
     return dataclasses.replace(params, base=base, arm=arm)
 
 
@@ -92,5 +108,6 @@ class Wind:
             a = np.exp(-dt / self.tau)
             scale = np.array([1.0, 1.0, 0.3])  # gusts are mostly horizontal
             self.gust = a * self.gust + self.std * np.sqrt(1 - a * a) * scale * self.rng.normal(
-                size=3)
+                size=3
+            )
         return self.mean + self.gust

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-
 from flyinghand.shared.mjcf import build_mjcf
 from flyinghand.shared.rotations import Array
 from flyinghand.shared.vehicle import VehicleParams
@@ -20,8 +19,14 @@ def _dead_zone(x: Array, half_width: float) -> Array:
 
 
 class Plant:
-    def __init__(self, params: VehicleParams, *, base_pos: Array | None = None,
-                 theta0: Array | None = None, timestep: float = 0.002) -> None:
+    def __init__(
+        self,
+        params: VehicleParams,
+        *,
+        base_pos: Array | None = None,
+        theta0: Array | None = None,
+        timestep: float = 0.002,
+    ) -> None:
         self.params = params
         self.xml = build_mjcf(params, base_pos=base_pos, timestep=timestep)
         self.model = mujoco.MjModel.from_xml_string(self.xml)
@@ -94,8 +99,9 @@ class Plant:
         self.data.ctrl[: self.n_rotors] = thrust
 
     # --- commands --------------------------------------------------------------------------
-    def command(self, *, armed: bool, rotor_thrusts: Array, theta_cmd: Array,
-                gripper: float) -> None:
+    def command(
+        self, *, armed: bool, rotor_thrusts: Array, theta_cmd: Array, gripper: float
+    ) -> None:
         self.armed = armed
         lo, hi = 0.0, self.params.rotors.thrust_max
         thrust = np.clip(rotor_thrusts, lo, hi) if armed else np.zeros(self.n_rotors)
@@ -114,7 +120,7 @@ class Plant:
         q = d.qpos[self._joint_qpos]
         qd = d.qvel[self._joint_dof]
         torque = self._kp * _dead_zone(self.motor_angle - q, self._half_play) - self._kv * qd
-        d.ctrl[self.n_rotors:] = np.clip(torque, -self._tau_max, self._tau_max)
+        d.ctrl[self.n_rotors :] = np.clip(torque, -self._tau_max, self._tau_max)
         self.gripper += (self.gripper_cmd - self.gripper) * (dt / 0.15)
         # External forces: wind on the base, ground-effect thrust gain per rotor.
         d.qfrc_applied[:] = 0
@@ -129,8 +135,15 @@ class Plant:
             gain = 1.0 / (1.0 - (radius / (4.0 * height)) ** 2) - 1.0
             if gain > 1e-4:
                 axis = d.site_xmat[site].reshape(3, 3)[:, 2]
-                mujoco.mj_applyFT(m, d, gain * thrust * axis, np.zeros(3), d.site_xpos[site],
-                                  self._base_body, d.qfrc_applied)
+                mujoco.mj_applyFT(
+                    m,
+                    d,
+                    gain * thrust * axis,
+                    np.zeros(3),
+                    d.site_xpos[site],
+                    self._base_body,
+                    d.qfrc_applied,
+                )
         mujoco.mj_step(m, d)
 
     def crashed(self) -> bool:

@@ -12,7 +12,6 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-
 from flyinghand.onboard.backend import Actuation, Backend, BackendError, CameraImage, Measurement
 from flyinghand.onboard.clock import Clock
 from flyinghand.onboard.twin.cameras import CameraRig
@@ -46,8 +45,9 @@ class TwinConfig:
 class TwinBackend(Backend):
     name = "twin"
 
-    def __init__(self, params: VehicleParams, clock: Clock, config: TwinConfig = TwinConfig()
-                 ) -> None:
+    def __init__(
+        self, params: VehicleParams, clock: Clock, config: TwinConfig = TwinConfig()
+    ) -> None:
         if config.start not in ("ground", "hover"):
             raise ValueError(f"twin start {config.start!r} must be 'ground' or 'hover'")
         if config.camera_rate_hz <= 0:
@@ -80,8 +80,9 @@ class TwinBackend(Backend):
             self.plant.armed = True
             self.plant.data.ctrl[:6] = self.nominal.hover_thrust_per_rotor
         if self.config.cameras and p.cameras:
-            self.rig = CameraRig(self.plant.xml, p.cameras,
-                                 separate_process=self.config.threaded_cameras)
+            self.rig = CameraRig(
+                self.plant.xml, p.cameras, separate_process=self.config.threaded_cameras
+            )
         self._t_offset = self.clock.now() - self.plant.time
         self._record_mocap()
 
@@ -94,16 +95,19 @@ class TwinBackend(Backend):
         plant = self._require()
         dt = plant.model.opt.timestep
         while plant.time + self._t_offset + 0.5 * dt < t:
-            self.plant.wind_force = self.wind.step(dt)
+            plant.wind_force = self.wind.step(dt)
             plant.step()
             self._record_mocap()
             if not np.all(np.isfinite(plant.data.qpos)):
                 raise BackendError(f"twin physics diverged at t = {plant.time:.3f} s")
-            if self.rig is not None and plant.time + self._t_offset >= self._next_camera:
-                if self.rig.capture(plant.data.qpos, plant.time + self._t_offset):
-                    self._next_camera += 1.0 / self.config.camera_rate_hz
-                    # A slow renderer drops frames rather than letting requests pile up.
-                    self._next_camera = max(self._next_camera, plant.time + self._t_offset)
+            t = plant.time + self._t_offset
+            if (
+                self.rig is not None
+                and t >= self._next_camera
+                and self.rig.capture(plant.data.qpos, t)
+            ):
+                # A slow renderer drops frames rather than letting requests pile up.
+                self._next_camera = max(self._next_camera + 1.0 / self.config.camera_rate_hz, t)
 
     def _record_mocap(self) -> None:
         p = self.plant
@@ -143,12 +147,18 @@ class TwinBackend(Backend):
 
     def write(self, actuation: Actuation) -> None:
         plant = self._require()
-        for name, v in (("rotor_thrusts", actuation.rotor_thrusts),
-                        ("theta_cmd", actuation.theta_cmd)):
+        for name, v in (
+            ("rotor_thrusts", actuation.rotor_thrusts),
+            ("theta_cmd", actuation.theta_cmd),
+        ):
             if not np.all(np.isfinite(v)):
                 raise BackendError(f"refusing non-finite {name}: {np.asarray(v).tolist()}")
-        plant.command(armed=actuation.armed, rotor_thrusts=actuation.rotor_thrusts,
-                      theta_cmd=actuation.theta_cmd, gripper=actuation.gripper)
+        plant.command(
+            armed=actuation.armed,
+            rotor_thrusts=actuation.rotor_thrusts,
+            theta_cmd=actuation.theta_cmd,
+            gripper=actuation.gripper,
+        )
 
     def read_cameras(self) -> list[CameraImage]:
         return self.rig.take() if self.rig is not None else []
