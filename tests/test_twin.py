@@ -141,3 +141,15 @@ def test_cameras_render_640x480_jpeg_at_the_configured_rate(params):
         img = cv2.imdecode(np.frombuffer(f.jpeg, np.uint8), cv2.IMREAD_COLOR)
         assert img.shape == (480, 640, 3)
         assert img.std() > 5  # a real picture, not a blank frame
+
+
+def test_lockstep_advances_exactly_one_period_per_tick(params):
+    clock = LockstepClock(0.01)
+    twin = TwinBackend(params, clock, TwinConfig(start="hover", cameras=False))
+    twin.connect()
+    for _ in range(37):
+        twin.write(_hover_actuation(params))
+        clock.wait_next_tick()
+        m = twin.read()
+    assert twin.plant.time == pytest.approx(0.37, abs=1e-9)
+    assert m.stamp == pytest.approx(0.37)

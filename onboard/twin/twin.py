@@ -100,14 +100,14 @@ class TwinBackend(Backend):
             self._record_mocap()
             if not np.all(np.isfinite(plant.data.qpos)):
                 raise BackendError(f"twin physics diverged at t = {plant.time:.3f} s")
-            t = plant.time + self._t_offset
+            now = plant.time + self._t_offset
             if (
                 self.rig is not None
-                and t >= self._next_camera
-                and self.rig.capture(plant.data.qpos, t)
+                and now >= self._next_camera
+                and self.rig.capture(plant.data.qpos, now)
             ):
                 # A slow renderer drops frames rather than letting requests pile up.
-                self._next_camera = max(self._next_camera + 1.0 / self.config.camera_rate_hz, t)
+                self._next_camera = max(self._next_camera + 1.0 / self.config.camera_rate_hz, now)
 
     def _record_mocap(self) -> None:
         p = self.plant
