@@ -1,7 +1,8 @@
 """The onboard loop's clock (design.md, "Time").
 
-``RealtimeClock`` paces ticks to the wall clock with absolute deadlines (no drift; a late tick
-does not shift later ones, missed deadlines are counted and skipped). ``LockstepClock`` advances
+``RealtimeClock`` paces ticks to the wall clock with absolute deadlines (no drift: a late tick
+does not shift later ones). A tick late by a few periods runs at once
+(no state message is lost to a short stall). ``LockstepClock`` advances
 exactly one period per tick and never sleeps: runs are deterministic and faster than real time.
 """
 
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Literal
 
 ClockMode = Literal["realtime", "lockstep"]
@@ -21,6 +23,9 @@ class Clock(ABC):
         self.period = period
         self.tick = 0
         self.overruns = 0
+        """Tick slots skipped because the loop fell too far behind."""
+        self.late_ticks = 0
+        """Ticks that started more than one period after their deadline."""
 
     @abstractmethod
     def now(self) -> float:
@@ -41,26 +46,40 @@ class LockstepClock(Clock):
 
 
 class RealtimeClock(Clock):
-    def __init__(self, period: float) -> None:
+    max_catch_up = 5
+    """A tick at most this many periods late runs at once (keeps the 100 Hz count through a
+    short stall); later than that, the missed slots are skipped and counted as overruns."""
+
+    def __init__(
+        self,
+        period: float,
+        *,
+        time_fn: Callable[[], float] = time.perf_counter,
+        sleep_fn: Callable[[float], None] = time.sleep,
+    ) -> None:
         super().__init__(period)
-        self._t0 = time.perf_counter()
+        self._time = time_fn
+        self._sleep = sleep_fn
+        self._t0 = time_fn()
 
     def now(self) -> float:
-        return time.perf_counter() - self._t0
+        return self._time() - self._t0
 
     def wait_next_tick(self) -> float:
         self.tick += 1
         deadline = self.tick * self.period
         now = self.now()
         if now > deadline + self.period:
-            # Too late for this slot: skip to the next one rather than bursting to catch up.
+            self.late_ticks += 1
+        if now > deadline + self.max_catch_up * self.period:
+            # Far too late: skip to the current slot rather than bursting through stale ones.
             missed = int((now - deadline) // self.period)
             self.overruns += missed
             self.tick += missed
             deadline = self.tick * self.period
         remaining = deadline - self.now()
         if remaining > 0.002:
-            time.sleep(remaining - 0.001)
+            self._sleep(remaining - 0.001)
         while self.now() < deadline:  # the last millisecond spins: sleep() overshoots by ~0.1 ms
             pass
         return self.now()

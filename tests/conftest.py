@@ -61,3 +61,12 @@ class InProcessPilot:
 def rmse(errors: list[np.ndarray]) -> float:
     e = np.asarray(errors)
     return float(np.sqrt((e**2).sum(axis=1).mean()))
+
+
+def pytest_sessionfinish(session, exitstatus):
+    # In CI nothing may be skipped: a skipped rendering or browser test is a failure.
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    skipped = reporter.stats.get("skipped", []) if reporter else []
+    if os.environ.get("CI") == "true" and skipped:
+        reporter.write_line(f"CI: {len(skipped)} test(s) skipped; failing the run", red=True)
+        session.exitstatus = 1

@@ -97,6 +97,7 @@ def _loop(params, seconds: float) -> dict[str, float]:
         **percentiles(jitter, "loop_jitter", "ms"),
         **percentiles(ticks, "loop_tick_compute", "ms"),
         "loop_overruns": clock.overruns,
+        "loop_late_ticks": clock.late_ticks,
         "loop_camera_frames_per_s": frames / seconds,
         "loop_seconds": seconds,
     }

@@ -104,14 +104,15 @@ def _render_process(
     while True:
         try:
             req = conn.recv()
+            if req is None:
+                break
+            try:
+                reply: object = renderer.render(*req)
+            except Exception as exc:
+                reply = f"render failed: {exc}"
+            conn.send(reply)
         except (EOFError, OSError):
-            break
-        if req is None:
-            break
-        try:
-            conn.send(renderer.render(*req))
-        except Exception as exc:
-            conn.send(f"render failed: {exc}")
+            break  # the parent went away: nothing left to render for
     renderer.close()
 
 
@@ -205,10 +206,11 @@ class CameraRig:
         if self._conn is not None:
             with contextlib.suppress(OSError):
                 self._conn.send(None)
-            self._conn.close()
-            self._conn = None
         if self._proc is not None:
             self._proc.join(timeout=5.0)
             if self._proc.is_alive():
                 self._proc.kill()
             self._proc = None
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None

@@ -1,0 +1,75 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+CLI = [sys.executable, "-m", "flyinghand.groundstation.cli"]
+
+
+def _run(*args, timeout=120):
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("command", [[], ["onboard"], ["sim"], ["bench"], ["bench", "twin"]])
+def test_every_command_has_help(command):
+    r = _run(*command, "--help")
+    assert r.returncode == 0
+    assert "usage: flyinghand" in r.stdout
+
+
+def test_onboard_help_names_the_required_flags():
+    out = _run("onboard", "--help").stdout
+    for flag in ("--backend", "--clock", "--listen", "--seed", "--camera-rate"):
+        assert flag in out
+
+
+def test_wrong_flag_and_wrong_choice_are_named():
+    r = _run("onboard", "--clok", "lockstep")
+    assert r.returncode == 2 and "--clok" in r.stderr
+    r = _run("onboard", "--backend", "px4")
+    assert r.returncode == 2 and "invalid choice: 'px4'" in r.stderr
+
+
+def test_missing_params_file_is_a_clear_error(tmp_path):
+    r = _run("onboard", "--params", str(tmp_path / "nope.toml"), "--no-cameras")
+    assert r.returncode == 2
+    assert "vehicle parameter file not found" in r.stderr and "nope.toml" in r.stderr
+
+
+def test_bad_endpoint_is_a_clear_error():
+    r = _run("onboard", "--listen", "127.0.0.1:7447", "--no-cameras")
+    assert r.returncode == 2 and "is not of the form tcp/HOST:PORT" in r.stderr
+
+
+def test_sim_runs_and_stops_by_itself(free_port):
+    r = _run(
+        "sim",
+        "--clock",
+        "lockstep",
+        "--duration",
+        "2",
+        "--no-cameras",
+        "--listen",
+        f"tcp/127.0.0.1:{free_port}",
+    )
+    assert r.returncode == 0, r.stderr
+    assert "listening on tcp/127.0.0.1" in r.stdout
+
+
+def test_bench_twin_prints_a_table_and_writes_json(tmp_path):
+    out = tmp_path / "twin.json"
+    r = _run("bench", "twin", "--seconds", "2", "--json", str(out), timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "| physics_steps_per_s" in r.stdout
+    figures = json.loads(out.read_text())
+    for key in (
+        "physics_steps_per_s",
+        "render_base_640x480_frames_per_s",
+        "render_ee_640x480_frames_per_s",
+        "loop_period_ms_p50",
+    ):
+        assert figures[key] > 0, key
+    assert figures["loop_jitter_ms_p99"] >= figures["loop_jitter_ms_p50"] >= 0
+    assert figures["physics_steps_per_s"] > 1000
+    assert 9.0 < figures["loop_period_ms_p50"] < 11.0

@@ -1,0 +1,156 @@
+"""The onboard service as its own process, commanded over Zenoh on 127.0.0.1."""
+
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from flyinghand.groundstation.link import VehicleLink
+from flyinghand.shared import messages as msg
+from flyinghand.shared.messages import Mode, StatusCode
+from flyinghand.shared.transport import TransportConfig
+
+HERE = Path(__file__).parent
+
+
+def _wait(predicate, timeout, what):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@pytest.fixture
+def onboard(free_port, tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    log = open(tmp_path / "onboard.log", "w")  # noqa: SIM115 - open for the fixture lifetime
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "flyinghand.groundstation.cli",
+            "onboard",
+            "--backend",
+            "twin",
+            "--clock",
+            "realtime",
+            "--listen",
+            endpoint,
+            "--start",
+            "hover",
+            "--camera-rate",
+            "20",
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    link = VehicleLink(TransportConfig(connect=(endpoint,)), source="test")
+    try:
+        _wait(lambda: link.state.count > 50, 60, "state from the onboard process")
+        yield proc, link, endpoint
+    finally:
+        link.close()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
+        print((tmp_path / "onboard.log").read_text()[-3000:])
+
+
+def _stream(link, pos, seconds):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        link.send_target(tuple(pos))
+        time.sleep(0.02)
+
+
+def test_follows_targets_with_state_at_100hz_and_cameras_at_the_set_rate(onboard):
+    _, link, _ = onboard
+    start = np.array(link.state.latest.ee_pos)
+    _stream(link, start, 0.3)  # 'track' needs a fresh target onboard first
+    link.send_mode("track")
+    n0, c0 = link.state.count, {k: s.count for k, s in link.cameras.items()}
+    t0 = time.monotonic()
+    goal = start + np.array([0.25, 0.0, 0.1])
+    _stream(link, goal, 6.0)
+    elapsed = time.monotonic() - t0
+    state = link.state.latest
+    assert state.mode is Mode.TRACKING
+    assert np.linalg.norm(np.array(state.ee_pos) - goal) < 0.05
+    assert state.target_ack_seq > 0
+    state_rate = (link.state.count - n0) / elapsed
+    assert abs(state_rate - 100.0) / 100.0 < 0.05, f"state at {state_rate:.1f} Hz"
+    for cam in ("base", "ee"):
+        rate = (link.cameras[cam].count - c0.get(cam, 0)) / elapsed
+        assert abs(rate - 20.0) < 2.0, f"camera {cam} at {rate:.1f} Hz"
+        frame = link.cameras[cam].latest
+        assert frame.width == 640 and frame.jpeg[:2] == b"\xff\xd8"
+    assert link.telemetry.latest.controller == "baseline"
+
+
+def test_rejections_over_the_wire_name_the_reason_and_flight_goes_on(onboard):
+    _, link, _ = onboard
+    here = tuple(link.state.latest.ee_pos)
+    _stream(link, here, 0.3)
+    link.send_mode("track")
+    _stream(link, here, 0.5)
+    nan_seq = link.send_target((0.0, math.nan, 1.3))
+    out_seq = link.send_target((0.0, 0.0, 9.0))
+    link.send_raw(link.keys.ee_target, b"\xc1 definitely not msgpack")
+    _stream(link, here, 0.5)
+    nan = link.wait_status(lambda s: s.ref_seq == nan_seq)
+    out = link.wait_status(lambda s: s.ref_seq == out_seq)
+    garbage = link.wait_status(lambda s: s.code is StatusCode.MALFORMED)
+    assert nan.code is StatusCode.NOT_FINITE and "not finite" in nan.reason
+    assert out.code is StatusCode.OUTSIDE_WORKSPACE and "outside the workspace" in out.reason
+    assert garbage is not None and "not a valid EETarget" in garbage.reason
+    assert link.state.latest.mode is Mode.TRACKING
+    assert np.linalg.norm(np.array(link.state.latest.ee_pos) - here) < 0.05
+
+
+def test_killing_the_sender_holds_then_lands(onboard):
+    _, link, endpoint = onboard
+    sender = subprocess.Popen(
+        [sys.executable, str(HERE / "zenoh_sender.py"), "--connect", endpoint],
+        stdout=subprocess.DEVNULL,
+    )
+    try:
+        _wait(lambda: link.state.latest.mode is Mode.TRACKING, 20, "TRACKING")
+        time.sleep(2.0)
+        sender.send_signal(signal.SIGKILL)
+        sender.wait(timeout=5)
+        t_kill = time.monotonic()
+        _wait(lambda: link.state.latest.mode is Mode.HOLD, 2.0, "HOLD after the sender died")
+        t_hold = time.monotonic() - t_kill
+        held = np.array(link.state.latest.ee_target_pos)
+        drift = ref_motion = 0.0
+        settle = time.monotonic() + 0.5  # the EE first closes its tracking lag
+        deadline = time.monotonic() + 6.0
+        while link.state.latest.mode is Mode.HOLD and time.monotonic() < deadline:
+            st = link.state.latest
+            ref_motion = max(ref_motion, float(np.linalg.norm(np.array(st.ee_target_pos) - held)))
+            if time.monotonic() > settle:
+                drift = max(drift, float(np.linalg.norm(np.array(st.ee_pos) - held)))
+            time.sleep(0.01)
+        assert link.state.latest.mode is Mode.LAND, "no LAND after the link timeout"
+        t_land = time.monotonic() - t_kill
+        assert ref_motion < 1e-6, "the hold reference moved"
+        assert drift < 0.05, f"EE drifted {drift:.3f} m while holding"
+        _wait(lambda: link.state.latest.mode is Mode.DISARMED, 30.0, "touchdown")
+    finally:
+        if sender.poll() is None:
+            sender.kill()
+    assert t_hold < 1.0
+    assert 2.5 < t_land < 5.0
+    codes = [s.code for s in link.statuses]
+    assert StatusCode.TARGET_STALE in codes and StatusCode.LINK_LOST in codes
+    assert link.state.latest.base_pos[2] < 0.4
+    assert isinstance(link.telemetry.latest, msg.Telemetry)
