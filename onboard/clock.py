@@ -1,7 +1,7 @@
 """The onboard loop's clock (design.md, "Time").
 
 ``RealtimeClock`` paces ticks to the wall clock with absolute deadlines (no drift: a late tick
-does not shift later ones). A tick late by a few periods runs at once
+does not shift later ones). A tick up to 25 periods late runs at once
 (no state message is lost to a short stall). ``LockstepClock`` advances
 exactly one period per tick and never sleeps: runs are deterministic and faster than real time.
 """
@@ -46,7 +46,7 @@ class LockstepClock(Clock):
 
 
 class RealtimeClock(Clock):
-    max_catch_up = 5
+    max_catch_up = 25
     """A tick at most this many periods late runs at once (keeps the 100 Hz count through a
     short stall); later than that, the missed slots are skipped and counted as overruns."""
 

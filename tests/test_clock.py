@@ -34,9 +34,9 @@ def test_realtime_catches_up_short_stalls_and_skips_long_ones():
     ft.t += 0.03  # a 30 ms stall: the next ticks run at once, none is lost
     c.wait_next_tick()
     assert c.late_ticks == 1 and c.overruns == 0
-    ft.t += 0.2  # a 200 ms stall: the stale slots are skipped and counted
+    ft.t += 0.5  # a 500 ms stall: the stale slots are skipped and counted
     c.wait_next_tick()
-    assert c.overruns >= 18
+    assert c.overruns >= 45
     assert c.now() == pytest.approx(c.tick * c.period, abs=1e-3)
 
 
