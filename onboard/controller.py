@@ -34,6 +34,11 @@ class ControlOutput:
     status: str = "ok"
     l1_wrench: Array = field(default_factory=lambda: np.zeros(6))
     l1_joint: Array = field(default_factory=lambda: np.zeros(4))
+    lin_ms: float = 0.0
+    """Time spent linearising (MPC only)."""
+    qp_ms: float = 0.0
+    """Time spent in the QP solver (MPC only)."""
+    iterations: int = 0
 
 
 class Controller(ABC):

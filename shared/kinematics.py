@@ -76,3 +76,15 @@ def arm_jacobian(arm: ArmParams, theta: Array) -> Array:
         J[:3, i] = np.cross(z, p_E - frames[i][:3, 3])
         J[3:, i] = z
     return J
+
+
+def arm_mass_moment(arm: ArmParams, theta: Array) -> Array:
+    """Sum of m_i c_i over the links (kg m, body frame): the arm's first mass moment.
+
+    Each link's mass sits at the middle of the segment between consecutive DH origins, as in
+    the MJCF (a capsule from one joint to the next). Gravity on the arm then exerts
+    cross(moment, R^T g_W) about the base origin.
+    """
+    T_BD = base_to_arm(arm)
+    origins = [(T_BD @ F)[:3, 3] for F in dh_chain(arm, theta)]
+    return sum(m * 0.5 * (origins[i] + origins[i + 1]) for i, m in enumerate(arm.link_mass))

@@ -1,0 +1,195 @@
+"""The paper's end-effector-centric whole-body MPC as a ``Controller`` (RTI, HPIPM).
+
+Each tick: warm-started linearisation point (the previous solution, shifted by one control
+period) -> one real-time iteration -> u_0 = [wrench, theta_cmd]. A failed QP never reaches the
+vehicle: the previous solution's shifted input is applied instead and the status says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from flyinghand.onboard.controller import Controller, ControlOutput, Reference
+from flyinghand.onboard.estimator import StateEstimate
+from flyinghand.onboard.mpc.model import NU, NX
+from flyinghand.onboard.mpc.ocp import N_WALLS, NR, MPCLimits, P
+from flyinghand.onboard.mpc.solver import RTISolver
+from flyinghand.shared.kinematics import arm_mass_moment
+from flyinghand.shared.rotations import matrix_to_quat
+from flyinghand.shared.vehicle import GRAVITY, VehicleParams
+
+
+@dataclass(frozen=True)
+class MPCWeights:
+    """The paper's controller parameters (Table "Controller Parameters")."""
+
+    Q_p: float = 12.0
+    Q_R: float = 10.0
+    Q_v: float = 0.1
+    """On linear and angular base velocity (6 entries)."""
+    Q_theta: float = 0.1
+    Q_force: float = 0.03
+    Q_torque: float = 0.1
+    Q_theta_cmd: float = 0.1
+    """The paper lists 6 input weights for a 10-D input; the joint command gets the torque
+    weight. The slow-arm ablation multiplies this by 5."""
+
+    def vector(self, params: VehicleParams) -> np.ndarray:
+        """Residual weights. The wrench weights act on the mass-normalised wrench M^-1 tau
+        (accelerations): read as newtons, the paper's 0.03 would let a 1 N disturbance push
+        the EE 5 cm, far from its measured 1.3 cm without L1. This reading matches the paper's
+        'mass matrix', which looks like M^-1."""
+        m = params.total_mass
+        J = np.array(params.base.inertia_diag)
+        return np.concatenate(
+            [
+                [self.Q_p] * 3,
+                [self.Q_R] * 3,
+                [self.Q_v] * 6,
+                [self.Q_theta] * 4,
+                np.full(3, self.Q_force / m**2),
+                self.Q_torque / J**2,
+                [self.Q_theta_cmd] * 4,
+            ]
+        )
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    N: int = 100
+    dt: float = 0.025
+    """Stage length (s): horizon 2.5 s."""
+    control_period: float = 0.01
+    weights: MPCWeights = MPCWeights()
+    limits: MPCLimits = MPCLimits()
+    walls: tuple[tuple[float, float, float, float], ...] = ((1.0, 0.0, 0.0, 2.45),)
+    """Half-spaces n.p <= d for base and EE (the twin's wall stands at x = 2.55 m)."""
+    floor_z: float = 0.0
+    iter_max: int = 20
+    mu0: float = 1e3
+    """Initial barrier: with slack penalties of 1e3 a small mu0 took 19 iterations, 1e3 takes
+    4-5 cold and 2-3 warm."""
+    max_failures: int = 5
+    """Consecutive QP failures after which the warm start is rebuilt from the measurement."""
+    extra: dict = field(default_factory=dict)
+
+
+class MPCController(Controller):
+    name = "mpc"
+
+    def __init__(self, params: VehicleParams, config: MPCConfig = MPCConfig()) -> None:
+        if len(config.walls) > N_WALLS:
+            raise ValueError(f"at most {N_WALLS} walls, got {len(config.walls)}")
+        self.params = params
+        self.config = config
+        self.solver = RTISolver(
+            params,
+            config.limits,
+            N=config.N,
+            dt=config.dt,
+            iter_max=config.iter_max,
+            mu0=config.mu0,
+        )
+        self._W = config.weights.vector(params)
+        assert self._W.size == NR
+        self._walls = np.zeros(4 * N_WALLS)
+        for k in range(N_WALLS):
+            if k < len(config.walls):
+                n = np.array(config.walls[k][:3], float)
+                self._walls[4 * k : 4 * k + 4] = [*(n / np.linalg.norm(n)), config.walls[k][3]]
+            else:
+                self._walls[4 * k : 4 * k + 4] = [0.0, 0.0, 1.0, 1e3]  # inactive
+        self._shift = config.control_period / config.dt
+        self._failures = 0
+        self._initialised = False
+        self.last_result = None
+
+    @staticmethod
+    def state_vector(est: StateEstimate) -> np.ndarray:
+        return np.concatenate(
+            [
+                est.base_pos,
+                matrix_to_quat(est.base_R),
+                est.base_lin_vel,
+                est.base_ang_vel,
+                est.theta,
+            ]
+        )
+
+    def _u_ref(self, est: StateEstimate) -> np.ndarray:
+        """Hover wrench at the current attitude (the arm's weight moment included) and the
+        current joint angles: u^r = [tau_hover, theta_hat]."""
+        g_B = est.base_R.T @ np.array([0.0, 0.0, -GRAVITY])
+        force = -self.params.total_mass * g_B
+        torque = -np.cross(arm_mass_moment(self.params.arm, est.theta), g_B)
+        return np.concatenate([force, torque, est.theta])
+
+    def reset(self, estimate: StateEstimate) -> None:
+        x0 = self.state_vector(estimate)
+        self.solver.xbar[:] = x0
+        self.solver.ubar[:] = self._u_ref(estimate)
+        self._failures = 0
+        self._initialised = True
+
+    def _set_params(self, est: StateEstimate, ref: Reference, floor_z: float) -> None:
+        p = self.solver.params
+        p[:, P["p_ref"]] = ref.ee_pos
+        p[:, P["q_ref"]] = matrix_to_quat(ref.ee_R)
+        p[:, P["theta_ref"]] = ref.theta_ref
+        p[:, P["u_ref"]] = self._u_ref(est)
+        p[:, P["W"]] = self._W
+        p[:, P["floor"]] = floor_z
+        p[:, P["walls"]] = self._walls
+
+    def _shift_guess(self) -> None:
+        s = self._shift
+        xb, ub = self.solver.xbar, self.solver.ubar
+        xb[:-1] += s * (xb[1:] - xb[:-1])
+        ub[:-1] += s * (ub[1:] - ub[:-1])
+        q = xb[:, 3:7]
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+
+    def compute(
+        self,
+        estimate: StateEstimate,
+        reference: Reference,
+        dt: float,
+        *,
+        floor_z: float | None = None,
+    ) -> ControlOutput:
+        if not self._initialised:
+            self.reset(estimate)
+        x0 = self.state_vector(estimate)
+        self._set_params(estimate, reference, self.config.floor_z if floor_z is None else floor_z)
+        u_prev = self.solver.ubar.copy()
+        x_prev = self.solver.xbar.copy()
+        result = self.solver.step(x0)
+        self.last_result = result
+        u = self.solver.ubar[0]
+        if not result.ok or not np.all(np.isfinite(self.solver.ubar)):
+            # Never apply a failed solve: fall back to the previous plan, shifted.
+            self._failures += 1
+            self.solver.ubar[:] = u_prev
+            self.solver.xbar[:] = x_prev
+            u = u_prev[0].copy()
+            status = f"fallback:{result.name}"
+            if self._failures >= self.config.max_failures:
+                self.reset(estimate)
+        else:
+            self._failures = 0
+            status = result.name
+        out = ControlOutput(
+            wrench=u[:6].copy(),
+            theta_cmd=u[6:].copy(),
+            predicted_ee=self.solver.ee_pred.copy(),
+            status=status,
+            lin_ms=result.lin_ms,
+            qp_ms=result.qp_ms,
+            iterations=result.iterations,
+        )
+        self._shift_guess()
+        return out
+
+
+__all__ = ["NU", "NX", "MPCConfig", "MPCController", "MPCWeights"]
