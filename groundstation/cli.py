@@ -46,6 +46,16 @@ def _parser() -> argparse.ArgumentParser:
         "640x480, control-loop period jitter in realtime mode.",
     )
     twin.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    mpc = bench_sub.add_parser(
+        "mpc",
+        help="MPC time per tick (linearisation + QP), one core",
+        description="Per-tick MPC solve time over closed-loop flight of "
+        "the full controller in the lockstep twin, on one core.",
+    )
+    mpc.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    mpc.add_argument("--ticks", type=int, default=3000, help="closed-loop ticks (100 Hz)")
+    mpc.add_argument("--trajectory", choices=["setpoint", "ellipse", "figure8"], default="figure8")
+    mpc.add_argument("--seed", type=int, default=0)
     twin.add_argument(
         "--seconds",
         type=float,
@@ -63,9 +73,13 @@ def main(argv: list[str] | None = None) -> int:
 
             return run_onboard(args)
         if args.command == "bench" and args.bench == "twin":
-            from flyinghand.onboard.twin.bench import run_bench_twin
+            from flyinghand.onboard.bench.twin import run_bench_twin
 
             return run_bench_twin(args)
+        if args.command == "bench" and args.bench == "mpc":
+            from flyinghand.onboard.bench.mpc import run_bench_mpc
+
+            return run_bench_mpc(args)
     except (VehicleParamsError, TransportConfigError) as exc:
         print(f"flyinghand: error: {exc}", file=sys.stderr)
         return 2

@@ -21,6 +21,8 @@ class Reference:
     theta_ref: Array
     """(4,) preferred joint angles theta^r (default pose, or stowed for take-off/landing)."""
     gripper: float = 0.0
+    ee_vel: Array = field(default_factory=lambda: np.zeros(3))
+    """(3,) rate of change of ee_pos (m/s): lets a predictive controller look ahead."""
 
 
 @dataclass(frozen=True)

@@ -47,5 +47,8 @@ class ReferenceShaper:
         R = goal.ee_R.copy() if ang <= astep else exp_so3(w * (astep / ang)) @ cur.ee_R
         jstep = self.max_joint_speed * dt
         theta = cur.theta_ref + np.clip(goal.theta_ref - cur.theta_ref, -jstep, jstep)
-        self.current = Reference(pos, R, theta, goal.gripper)
+        # Reference velocity: the shaped motion, smoothed over ~0.1 s (target streams jitter).
+        alpha = 1.0 - np.exp(-dt / 0.1)
+        vel = cur.ee_vel + alpha * ((pos - cur.ee_pos) / dt - cur.ee_vel)
+        self.current = Reference(pos, R, theta, goal.gripper, vel)
         return self.current

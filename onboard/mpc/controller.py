@@ -7,72 +7,16 @@ vehicle: the previous solution's shifted input is applied instead and the status
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 from flyinghand.onboard.controller import Controller, ControlOutput, Reference
 from flyinghand.onboard.estimator import StateEstimate
+from flyinghand.onboard.mpc.config import MPCConfig
 from flyinghand.onboard.mpc.model import NU, NX
-from flyinghand.onboard.mpc.ocp import N_WALLS, NR, MPCLimits, P
+from flyinghand.onboard.mpc.ocp import N_WALLS, NR, P
 from flyinghand.onboard.mpc.solver import RTISolver
 from flyinghand.shared.kinematics import arm_mass_moment
 from flyinghand.shared.rotations import matrix_to_quat
 from flyinghand.shared.vehicle import GRAVITY, VehicleParams
-
-
-@dataclass(frozen=True)
-class MPCWeights:
-    """The paper's controller parameters (Table "Controller Parameters")."""
-
-    Q_p: float = 12.0
-    Q_R: float = 10.0
-    Q_v: float = 0.1
-    """On linear and angular base velocity (6 entries)."""
-    Q_theta: float = 0.1
-    Q_force: float = 0.03
-    Q_torque: float = 0.1
-    Q_theta_cmd: float = 0.1
-    """The paper lists 6 input weights for a 10-D input; the joint command gets the torque
-    weight. The slow-arm ablation multiplies this by 5."""
-
-    def vector(self, params: VehicleParams) -> np.ndarray:
-        """Residual weights. The wrench weights act on the mass-normalised wrench M^-1 tau
-        (accelerations): read as newtons, the paper's 0.03 would let a 1 N disturbance push
-        the EE 5 cm, far from its measured 1.3 cm without L1. This reading matches the paper's
-        'mass matrix', which looks like M^-1."""
-        m = params.total_mass
-        J = np.array(params.base.inertia_diag)
-        return np.concatenate(
-            [
-                [self.Q_p] * 3,
-                [self.Q_R] * 3,
-                [self.Q_v] * 6,
-                [self.Q_theta] * 4,
-                np.full(3, self.Q_force / m**2),
-                self.Q_torque / J**2,
-                [self.Q_theta_cmd] * 4,
-            ]
-        )
-
-
-@dataclass(frozen=True)
-class MPCConfig:
-    N: int = 100
-    dt: float = 0.025
-    """Stage length (s): horizon 2.5 s."""
-    control_period: float = 0.01
-    weights: MPCWeights = MPCWeights()
-    limits: MPCLimits = MPCLimits()
-    walls: tuple[tuple[float, float, float, float], ...] = ((1.0, 0.0, 0.0, 2.45),)
-    """Half-spaces n.p <= d for base and EE (the twin's wall stands at x = 2.55 m)."""
-    floor_z: float = 0.0
-    iter_max: int = 20
-    mu0: float = 1e3
-    """Initial barrier: with slack penalties of 1e3 a small mu0 took 19 iterations, 1e3 takes
-    4-5 cold and 2-3 warm."""
-    max_failures: int = 5
-    """Consecutive QP failures after which the warm start is rebuilt from the measurement."""
-    extra: dict = field(default_factory=dict)
 
 
 class MPCController(Controller):
@@ -134,7 +78,9 @@ class MPCController(Controller):
 
     def _set_params(self, est: StateEstimate, ref: Reference, floor_z: float) -> None:
         p = self.solver.params
-        p[:, P["p_ref"]] = ref.ee_pos
+        t = np.minimum(np.arange(self.config.N + 1) * self.config.dt, self.config.preview_s)
+        p[:, P["p_ref"]] = ref.ee_pos + t[:, None] * ref.ee_vel
+        p[:, P["v_ref"]] = ref.ee_vel
         p[:, P["q_ref"]] = matrix_to_quat(ref.ee_R)
         p[:, P["theta_ref"]] = ref.theta_ref
         p[:, P["u_ref"]] = self._u_ref(est)
@@ -192,4 +138,4 @@ class MPCController(Controller):
         return out
 
 
-__all__ = ["NU", "NX", "MPCConfig", "MPCController", "MPCWeights"]
+__all__ = ["NU", "NX", "MPCController"]

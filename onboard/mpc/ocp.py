@@ -1,7 +1,7 @@
 """The optimal control problem: Gauss-Newton stage and terminal functions for the RTI.
 
-Per stage k the residual r = [e_p (3), e_R (3), e_v (6), e_theta (4), e_u (10)] with weights
-W (26, a parameter, so ablations need no rebuild) gives the Gauss-Newton QP terms
+Per stage k the residual r = [e_p (3), e_R (3), e_v (6), e_theta (4), e_tilt (2), e_u (10)]
+with weights W (28, a parameter, so ablations need no rebuild) gives the Gauss-Newton QP terms
 Q = Jx' W Jx, S = Ju' W Jx, R = Ju' W Ju, q = Jx' W r, r_u = Ju' W r. Stage weights are
 multiplied by dt (the stage cost approximates an integral, as acados does); the terminal
 cost is not.
@@ -18,10 +18,9 @@ Constraint rows h(x, u) with constant bounds (``bounds``):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import casadi as ca
 import numpy as np
+from flyinghand.onboard.mpc.config import MPCLimits
 from flyinghand.onboard.mpc.model import (
     IDX_P,
     IDX_Q,
@@ -38,8 +37,8 @@ from flyinghand.shared.rotors import allocation_matrix
 from flyinghand.shared.vehicle import VehicleParams
 
 N_WALLS = 2
-NR = 26  # residual rows
-NP = 3 + 4 + 4 + NU + NR + 1 + 4 * N_WALLS  # per-stage parameters
+NR = 28  # residual rows
+NP = 3 + 4 + 4 + 3 + NU + NR + 1 + 4 * N_WALLS  # per-stage parameters
 NG_U = 6
 NG = 16
 NG_N = NG - NG_U  # terminal: state rows only
@@ -47,25 +46,12 @@ IDX_BX = (7, 8, 9, 10, 11, 12, 2)  # v, omega, p_z (the floor row last, as rti.c
 INF = 1e9  # rti.c masks bounds beyond 1e8: one-sided constraints
 
 
-@dataclass(frozen=True)
-class MPCLimits:
-    v_max: float = 1.5
-    """Base speed limit per axis (m/s)."""
-    w_max: float = 2.0
-    """Base angular rate limit per axis (rad/s)."""
-    floor_margin: float = 0.03
-    """Arm points keep this clearance above the floor (m)."""
-    elbow_clearance: float = 0.05
-    """Elbow stays this far below the rotor plane (m)."""
-    keepout_radius: float = 0.45
-    """Wrist and EE stay outside this sphere around the body centre (m)."""
-
-
 def param_layout() -> dict[str, slice]:
     names = [
         ("p_ref", 3),
         ("q_ref", 4),
         ("theta_ref", 4),
+        ("v_ref", 3),
         ("u_ref", NU),
         ("W", NR),
         ("floor", 1),
@@ -89,11 +75,22 @@ def _residual_and_constraints(
     R_ref = quat_to_rot(p[P["q_ref"]])
     S = R_ref.T @ R_E - R_E.T @ R_ref
     e_R = 0.5 * ca.vertcat(S[2, 1], S[0, 2], S[1, 0])
-    res = [p_E - p[P["p_ref"]], e_R, x[IDX_V], x[IDX_W], x[IDX_TH] - p[P["theta_ref"]]]
+    R_B = quat_to_rot(x[IDX_Q])
+    # Base tilt: the horizontal part of the body z axis. The paper's cost leaves it free, and
+    # with 10 DoF for a 6-DoF EE task an unmodelled torque walked the base along that free
+    # direction into the joint limits; a small weight anchors it.
+    e_tilt = R_B[0:2, 2]
+    res = [
+        p_E - p[P["p_ref"]],
+        e_R,
+        x[IDX_V] - p[P["v_ref"]],
+        x[IDX_W],
+        x[IDX_TH] - p[P["theta_ref"]],
+        e_tilt,
+    ]
     if u is not None:
         res.append(u - p[P["u_ref"]])
     r = ca.vertcat(*res)
-    R_B = quat_to_rot(x[IDX_Q])
     floor = p[P["floor"]]
     p_B = x[IDX_P]
     elbow_B, wrist_B, ee_B = (R_B.T @ (pts[i] - p_B) for i in (0, 2, 3))

@@ -168,7 +168,8 @@ fh_rti *fh_rti_create(int N, int nx, int nu, int ng, int ngu, int np, int nbu,
 /*
  * x0 (nx): measured state; xbar ((N+1) nx), ubar (N nu): linearisation point, updated in
  * place to the new solution; p ((N+1) np): per-stage parameters. pe_out ((N+1) 3): EE
- * positions along the linearisation point. info (4): status, iterations, lin ms, qp ms.
+ * positions along the linearisation point. info (5): status, iterations, lin ms, qp ms
+ * (building + solving), of which building ms.
  */
 int fh_rti_step(fh_rti *s, const double *x0, double *xbar, double *ubar, const double *p,
                 double *pe_out, double *info) {
@@ -272,6 +273,7 @@ int fh_rti_step(fh_rti *s, const double *x0, double *xbar, double *ubar, const d
     d_ocp_qp_set_C(N, s->CN, &s->qp);
     d_ocp_qp_set_lg(N, lgN, &s->qp); d_ocp_qp_set_ug(N, ugN, &s->qp);
 
+    double t1b = now_ms();
     d_ocp_qp_ipm_solve(&s->qp, &s->sol, &s->iarg, &s->ws);
     int status, iter;
     d_ocp_qp_ipm_get_status(&s->ws, &status);
@@ -280,7 +282,7 @@ int fh_rti_step(fh_rti *s, const double *x0, double *xbar, double *ubar, const d
     for (int k = 0; k < N; k++)
         for (int i = 0; i < 3; i++) pe_out[k * 3 + i] = s->pe[k * 3 + i];
     for (int i = 0; i < 3; i++) pe_out[N * 3 + i] = s->peN[i];
-    info[0] = status; info[1] = iter; info[2] = t1 - t0; info[3] = t2 - t1;
+    info[0] = status; info[1] = iter; info[2] = t1 - t0; info[3] = t2 - t1; info[4] = t1b - t1;
     if (status != 0 && status != 1) return status; /* 1 = max iterations: still usable */
     /* Full Newton step on the linearisation point. */
     for (int i = 0; i < nx; i++) xbar[i] = x0[i];

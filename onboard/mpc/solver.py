@@ -28,6 +28,8 @@ class RTIResult:
     iterations: int
     lin_ms: float
     qp_ms: float
+    """QP time: building HPIPM's structures plus the interior-point solve."""
+    build_ms: float = 0.0
 
     @property
     def ok(self) -> bool:
@@ -117,7 +119,7 @@ class RTISolver:
         self.ubar = np.zeros((N, NU))
         self.params = np.zeros((N + 1, NP))
         self.ee_pred = np.zeros((N + 1, 3))
-        self._info = np.zeros(4)
+        self._info = np.zeros(5)
 
     def set(self, field: str, value: float | int) -> None:
         """An HPIPM IPM argument by name (ints for iter_max, warm_start, pred_corr, ...)."""
@@ -139,4 +141,10 @@ class RTISolver:
             _ptr(self._info),
         )
         status = int(self._info[0]) if code >= 0 else code
-        return RTIResult(status, int(self._info[1]), float(self._info[2]), float(self._info[3]))
+        return RTIResult(
+            status,
+            int(self._info[1]),
+            float(self._info[2]),
+            float(self._info[3]),
+            float(self._info[4]),
+        )

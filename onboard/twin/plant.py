@@ -93,8 +93,9 @@ class Plant:
         self.data.qvel[:] = 0
         mujoco.mj_forward(self.model, self.data)
 
-    def settle_rotors(self, thrust: float) -> None:
-        """Spin the rotors up to ``thrust`` instantly (for a hover start)."""
+    def settle_rotors(self, thrust: float | Array) -> None:
+        """Spin the rotors up to ``thrust`` (N, scalar or per rotor) instantly, for a hover
+        start."""
         self.data.act[: self.n_rotors] = thrust
         self.data.ctrl[: self.n_rotors] = thrust
 

@@ -22,9 +22,10 @@ from flyinghand.onboard.twin.disturbances import (
     perturb_params,
 )
 from flyinghand.onboard.twin.plant import Plant
-from flyinghand.shared.kinematics import arm_fk
+from flyinghand.shared.kinematics import arm_fk, arm_mass_moment
 from flyinghand.shared.rotations import Array, exp_so3, matrix_to_quat, quat_to_matrix
-from flyinghand.shared.vehicle import VehicleParams
+from flyinghand.shared.rotors import allocation_matrix
+from flyinghand.shared.vehicle import GRAVITY, VehicleParams
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,15 @@ class TwinConfig:
     threaded_cameras: bool = True
     """Render in a separate process (realtime). Lockstep runs pass False: inline, deterministic."""
     physics_dt: float = 0.002
+
+
+def hover_thrusts(params: VehicleParams, theta: Array) -> Array:
+    """Rotor thrusts that hold the level vehicle still with the arm at ``theta`` (nominal)."""
+    g_B = np.array([0.0, 0.0, -GRAVITY])
+    wrench = np.concatenate(
+        [-params.total_mass * g_B, -np.cross(arm_mass_moment(params.arm, theta), g_B)]
+    )
+    return np.linalg.solve(allocation_matrix(params.rotors), wrench)
 
 
 class TwinBackend(Backend):
@@ -76,9 +86,10 @@ class TwinBackend(Backend):
             # Place the base so that the nominal model puts the EE at hover_ee, level.
             base = np.array(self.config.hover_ee) - arm_fk(self.nominal.arm, theta)[:3, 3]
             self.plant.set_base_pose(base, np.array([1.0, 0.0, 0.0, 0.0]))
-            self.plant.settle_rotors(self.nominal.hover_thrust_per_rotor)
+            # Trimmed: the rotors already carry the weight and the arm's moment.
+            self.plant.settle_rotors(hover_thrusts(self.nominal, theta))
             self.plant.armed = True
-            self.plant.data.ctrl[:6] = self.nominal.hover_thrust_per_rotor
+            self.plant.data.ctrl[:6] = self.plant.data.act[:6]
         if self.config.cameras and p.cameras:
             self.rig = CameraRig(
                 self.plant.xml, p.cameras, separate_process=self.config.threaded_cameras

@@ -1,0 +1,153 @@
+"""Closed-loop flights in lockstep, shared by the benchmarks and the tests.
+
+The pilot feeds EE targets into the onboard service exactly as the Zenoh link would (encoded
+payloads into the inbox), so benchmarks measure the real loop: checks, shaping, controller,
+allocation, twin.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from flyinghand.onboard.baseline import BaselineController
+from flyinghand.onboard.clock import LockstepClock
+from flyinghand.onboard.controller import Controller
+from flyinghand.onboard.l1 import L1Adaptation, L1Config, L1Controller
+from flyinghand.onboard.mpc.config import MPCConfig
+from flyinghand.onboard.service import OnboardService, TickRecord
+from flyinghand.onboard.twin.disturbances import DisturbanceConfig
+from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
+from flyinghand.shared import messages as msg
+from flyinghand.shared.messages import Mode
+from flyinghand.shared.rotations import Array
+from flyinghand.shared.vehicle import VehicleParams
+
+ControllerName = Literal["full", "wo_l1", "wo_mpc", "slow_arm"]
+CONTROLLERS: tuple[ControllerName, ...] = ("full", "wo_l1", "wo_mpc", "slow_arm")
+
+
+def make_controller(
+    name: ControllerName,
+    params: VehicleParams,
+    *,
+    l1: L1Config = L1Config(),
+    mpc: MPCConfig | None = None,
+) -> Controller:
+    """The four controllers of Experiment I; slow_arm multiplies the arm input cost by 5."""
+    from flyinghand.onboard.mpc.controller import MPCController
+
+    mpc = mpc or MPCConfig()
+    if name == "wo_mpc":
+        return BaselineController(params)
+    if name == "wo_l1":
+        return MPCController(params, mpc)
+    if name == "full":
+        return L1Controller(MPCController(params, mpc), L1Adaptation(params, l1))
+    if name == "slow_arm":
+        w = mpc.weights
+        slow = dataclasses.replace(
+            mpc, weights=dataclasses.replace(w, Q_theta_cmd=5 * w.Q_theta_cmd)
+        )
+        return L1Controller(MPCController(params, slow), L1Adaptation(params, l1))
+    raise ValueError(f"controller {name!r} must be one of {CONTROLLERS}")
+
+
+Trajectory = Callable[[float], Array]
+
+
+def setpoint(t: float) -> Array:
+    return np.array([0.0, 0.0, 1.3])
+
+
+def ellipse(t: float) -> Array:
+    return np.array([0.5 * np.sin(0.3 * t), 0.0, 1.4 + 0.2 * np.sin(0.3 * t + 0.75)])
+
+
+def figure8(t: float) -> Array:
+    return np.array([0.1 + 0.6 * np.sin(0.3 * t), 0.0, 1.35 + 0.25 * np.sin(0.6 * t)])
+
+
+TRAJECTORIES: dict[str, Trajectory] = {"setpoint": setpoint, "ellipse": ellipse, "figure8": figure8}
+
+
+@dataclass
+class Flight:
+    t: list[float] = field(default_factory=list)
+    target: list[Array] = field(default_factory=list)
+    achieved: list[Array] = field(default_factory=list)
+    solve_ms: list[float] = field(default_factory=list)
+    lin_ms: list[float] = field(default_factory=list)
+    qp_ms: list[float] = field(default_factory=list)
+    statuses: list[str] = field(default_factory=list)
+    crashed: bool = False
+
+    @property
+    def errors(self) -> Array:
+        return np.linalg.norm(np.array(self.achieved) - np.array(self.target), axis=1)
+
+    @property
+    def rmse(self) -> float:
+        return float(np.sqrt(np.mean(self.errors**2)))
+
+
+def fly(
+    params: VehicleParams,
+    controller: Controller,
+    trajectory: Trajectory,
+    *,
+    seconds: float,
+    seed: int = 0,
+    disturbances: DisturbanceConfig | None = None,
+    on_tick: Callable[[TickRecord], None] | None = None,
+) -> Flight:
+    """Hover at trajectory(0), track for ``seconds``; the error is the twin's true EE."""
+    clock = LockstepClock(0.01)
+    twin = TwinBackend(
+        params,
+        clock,
+        TwinConfig(
+            seed=seed,
+            start="hover",
+            cameras=False,
+            hover_ee=tuple(trajectory(0.0)),
+            disturbances=DisturbanceConfig() if disturbances is None else disturbances,
+        ),
+    )
+    service = OnboardService(params, twin, clock, controller, initial_mode=Mode.HOVER)
+    service.start()
+    flight = Flight()
+    seq = 0
+
+    def send(payload: msg.EETarget | msg.ModeCommand, key: str) -> None:
+        service.submit(key, msg.encode(payload))
+
+    send(msg.EETarget(seq=0, stamp=0.0, ee_pos=tuple(trajectory(0.0))), service.keys.ee_target)
+    send(msg.ModeCommand(seq=0, request="track"), service.keys.mode_cmd)
+    try:
+        for _ in range(round(seconds / clock.period)):
+            t = clock.now()
+            goal = trajectory(t + clock.period)
+            seq += 1
+            send(msg.EETarget(seq=seq, stamp=t, ee_pos=tuple(goal)), service.keys.ee_target)
+            rec = service.tick()
+            if on_tick is not None:
+                on_tick(rec)
+            flight.t.append(rec.t)
+            flight.target.append(trajectory(rec.t))
+            flight.achieved.append(twin.true_ee_pos)
+            out = rec.output
+            if out is not None:
+                flight.solve_ms.append(rec.tick_ms)
+                flight.lin_ms.append(out.lin_ms)
+                flight.qp_ms.append(out.qp_ms)
+                flight.statuses.append(out.status)
+            if twin.crashed():
+                flight.crashed = True
+                break
+    finally:
+        service.close()
+    return flight
