@@ -56,6 +56,24 @@ def _parser() -> argparse.ArgumentParser:
     mpc.add_argument("--ticks", type=int, default=3000, help="closed-loop ticks (100 Hz)")
     mpc.add_argument("--trajectory", choices=["setpoint", "ellipse", "figure8"], default="figure8")
     mpc.add_argument("--seed", type=int, default=0)
+    tr = bench_sub.add_parser(
+        "tracking",
+        help="the paper's Experiment I: EE tracking RMSE",
+        description="Setpoint, ellipse and figure-8 EE trajectories with "
+        "full / w/o L1 / w/o MPC / slow-arm controllers on several "
+        "disturbance seeds (lockstep twin).",
+    )
+    tr.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    tr.add_argument("--seeds", type=int, default=3, help="disturbance seeds 0..N-1")
+    tr.add_argument("--seconds", type=float, default=60.0, help="length of each run (s)")
+    tr.add_argument("--out", default="artifacts", help="folder for the PNG plots")
+    tr.add_argument("--workers", type=int, default=0, help="parallel runs (default: cores)")
+    tr.add_argument(
+        "--controllers",
+        nargs="+",
+        choices=["full", "wo_l1", "wo_mpc", "slow_arm"],
+        help="subset of controllers (default: all)",
+    )
     twin.add_argument(
         "--seconds",
         type=float,
@@ -76,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
             from flyinghand.onboard.bench.twin import run_bench_twin
 
             return run_bench_twin(args)
+        if args.command == "bench" and args.bench == "tracking":
+            from flyinghand.onboard.bench.tracking import run_bench_tracking
+
+            return run_bench_tracking(args)
         if args.command == "bench" and args.bench == "mpc":
             from flyinghand.onboard.bench.mpc import run_bench_mpc
 

@@ -64,6 +64,16 @@ def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realti
     )
 
 
+def make_onboard_controller(name: str, params: VehicleParams) -> Controller:
+    if name == "baseline":
+        return BaselineController(params)
+    from flyinghand.onboard.l1 import L1Adaptation, L1Controller
+    from flyinghand.onboard.mpc.controller import MPCController
+
+    mpc = MPCController(params)  # compiles the C code on first use (cached)
+    return mpc if name == "mpc-no-l1" else L1Controller(mpc, L1Adaptation(params))
+
+
 def build_service(args: argparse.Namespace, params: VehicleParams | None = None) -> OnboardService:
     params = params or load_vehicle_params(args.params)
     if args.camera_rate <= 0:
@@ -80,7 +90,7 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
             threaded_cameras=args.clock == "realtime",
         ),
     )
-    controller: Controller = BaselineController(params)
+    controller = make_onboard_controller(args.controller, params)
     transport = TransportConfig(
         listen=tuple(args.listen or [DEFAULT_ENDPOINT]), connect=tuple(args.connect)
     )

@@ -455,6 +455,8 @@ class OnboardService:
             predicted_ee=[] if output is None else [tuple(p) for p in output.predicted_ee],
             target_age_s=-1.0 if t is None else now - self._target_time,
             solver_status="" if output is None else output.status,
+            solve_ms=0.0 if output is None else output.lin_ms + output.qp_ms,
+            qp_iterations=0 if output is None else output.iterations,
         )
         self._pub["telemetry"].put(msg.encode(tel))
         for img in self.backend.read_cameras():

@@ -104,6 +104,9 @@ class Telemetry(_Message, frozen=True, kw_only=True):
     target_age_s: float = -1.0
     """Age of the newest accepted target on the onboard clock (-1: none yet)."""
     solver_status: str = ""
+    solve_ms: float = 0.0
+    """Controller solve time this tick (MPC: linearisation + QP)."""
+    qp_iterations: int = 0
 
 
 class CameraFrame(_Message, frozen=True, kw_only=True):

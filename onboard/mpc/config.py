@@ -35,9 +35,11 @@ class MPCWeights:
     """Not in the paper: keeps base roll/pitch from drifting along the task's null space."""
     Q_force: float = 0.03
     Q_torque: float = 0.1
-    Q_theta_cmd: float = 0.1
-    """The paper lists 6 input weights for a 10-D input; the joint command gets the torque
-    weight. The slow-arm ablation multiplies this by 5."""
+    Q_theta_cmd: float = 0.5
+    """Weight on theta_cmd - theta_hat. The paper lists 6 input weights for a 10-D input; the
+    torque weight 0.1 on the joint command let the arm loop fight the servo lag and the base
+    on 1 of 3 seeds (divergence within 10-40 s, `flyinghand bench tracking`); 0.5 flies every
+    seed. The slow-arm ablation multiplies it by 5."""
 
     def vector(self, params: VehicleParams) -> np.ndarray:
         """Residual weights. The wrench weights act on the mass-normalised wrench M^-1 tau

@@ -40,6 +40,8 @@ class Plant:
         self.theta_cmd = np.array(params.arm.theta_default if theta0 is None else theta0, float)
         self.data.qpos[self._joint_qpos] = self.theta_cmd
         self.motor_angle = self.theta_cmd.copy()
+        self.servo_offset = np.zeros(4)
+        """Servo zero-calibration error (rad): the servo drives to theta_cmd + offset."""
         self.gripper = 0.0
         self.gripper_cmd = 0.0
         self.wind_force = np.zeros(3)
@@ -117,7 +119,8 @@ class Plant:
         dt = m.opt.timestep
         # Servo: motor angle follows the command with delay beta; the link follows the motor
         # through the gear's dead zone.
-        self.motor_angle += (self.theta_cmd - self.motor_angle) * (dt / self._beta)
+        target = self.theta_cmd + self.servo_offset
+        self.motor_angle += (target - self.motor_angle) * (dt / self._beta)
         q = d.qpos[self._joint_qpos]
         qd = d.qvel[self._joint_dof]
         torque = self._kp * _dead_zone(self.motor_angle - q, self._half_play) - self._kv * qd
