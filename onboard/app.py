@@ -60,6 +60,13 @@ def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realti
     p.add_argument("--camera-rate", type=float, default=30.0, help="camera frame rate (Hz)")
     p.add_argument("--no-cameras", action="store_true", help="do not render cameras")
     p.add_argument(
+        "--controller",
+        choices=["mpc", "mpc-no-l1", "baseline"],
+        default="mpc",
+        help="mpc: whole-body MPC with L1 adaptation (default); mpc-no-l1; baseline: cascaded "
+        "PID + arm IK (the paper's w/o MPC)",
+    )
+    p.add_argument(
         "--duration", type=float, default=None, help="stop after this many seconds of onboard time"
     )
 
@@ -91,6 +98,8 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
         ),
     )
     controller = make_onboard_controller(args.controller, params)
+    # Take-off, hover and landing are base-centric: the cascaded PID flies them.
+    base_controller = None if args.controller == "baseline" else BaselineController(params)
     transport = TransportConfig(
         listen=tuple(args.listen or [DEFAULT_ENDPOINT]), connect=tuple(args.connect)
     )
@@ -103,6 +112,7 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
         keys=Keys(args.vehicle_id),
         session=session,
         initial_mode=Mode.HOVER if args.start == "hover" else Mode.DISARMED,
+        base_controller=base_controller,
     )
 
 

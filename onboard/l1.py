@@ -142,6 +142,10 @@ class L1Adaptation:
         s.theta_hat = s.theta_hat + dt * (th_dot + c.a_theta * (s.theta_hat - est.theta))
 
 
+MIN_DT = 0.002
+"""Shortest interval (s) between measurements the adaptation law is run on."""
+
+
 class L1Controller(Controller):
     """Wraps a controller with L1 adaptation: the paper's "full" controller around the MPC."""
 
@@ -159,10 +163,14 @@ class L1Controller(Controller):
     def compute(self, estimate: StateEstimate, reference: Reference, dt: float) -> ControlOutput:
         if not self._initialised:
             self.reset(estimate)
-        self.l1.adapt(estimate, dt)
+        # The law assumes a sampling period: catch-up ticks microseconds apart (realtime, after
+        # a stall) carry no new information and would make its gain ~1/dt explode.
+        adapt = dt >= MIN_DT
+        if adapt:
+            self.l1.adapt(estimate, dt)
         out = self.inner.compute(estimate, reference, dt)
         wrench, theta_cmd = self.l1.compensate(out.wrench, out.theta_cmd, estimate.base_R)
-        self.l1.predict(estimate, wrench, theta_cmd, dt)
+        self.l1.predict(estimate, wrench, theta_cmd, max(dt, 0.0))
         s = self.l1.s
         return ControlOutput(
             wrench=wrench,

@@ -47,8 +47,11 @@ class ReferenceShaper:
         R = goal.ee_R.copy() if ang <= astep else exp_so3(w * (astep / ang)) @ cur.ee_R
         jstep = self.max_joint_speed * dt
         theta = cur.theta_ref + np.clip(goal.theta_ref - cur.theta_ref, -jstep, jstep)
-        # Reference velocity: the shaped motion, smoothed over ~0.1 s (target streams jitter).
+        # Reference velocity, for look-ahead: the shaped motion smoothed over ~0.1 s (target
+        # streams jitter). A goal the limiter has to slow down is a jump, not a path: no
+        # look-ahead then, or the controller would aim past the goal.
         alpha = 1.0 - np.exp(-dt / 0.1)
-        vel = cur.ee_vel + alpha * ((pos - cur.ee_pos) / dt - cur.ee_vel)
+        moving = np.zeros(3) if dist > step else (pos - cur.ee_pos) / dt
+        vel = cur.ee_vel + alpha * (moving - cur.ee_vel)
         self.current = Reference(pos, R, theta, goal.gripper, vel)
         return self.current

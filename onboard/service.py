@@ -63,13 +63,19 @@ class OnboardService:
         keys: Keys = Keys(),
         session: zenoh.Session | None = None,
         initial_mode: Mode = Mode.DISARMED,
+        base_controller: Controller | None = None,
     ) -> None:
+        """``controller`` tracks EE targets (TRACKING, HOLD). ``base_controller``, if given,
+        flies the base-centric phases (take-off and HOVER, LAND): an EE-centric cost leaves
+        the base height free, and a 10-DoF vehicle can hold the EE goal from many heights."""
         if initial_mode not in (Mode.DISARMED, Mode.HOVER):
             raise ValueError(f"initial mode must be DISARMED or HOVER, got {initial_mode}")
         self.params = params
         self.backend = backend
         self.clock = clock
         self.controller = controller
+        self.base_controller = base_controller or controller
+        self._active = self._controller_for(initial_mode)
         self.safety = safety
         self.keys = keys
         self.session = session
@@ -87,6 +93,7 @@ class OnboardService:
         self._touchdown_since: float | None = None
         self._seq = {"state": 0, "telemetry": 0, "status": 0, "camera": 0}
         self._last_tick_start: float | None = None
+        self._last_stamp: float | None = None
         self._stop = threading.Event()
         self._started = False
         self.ticks = 0
@@ -124,7 +131,7 @@ class OnboardService:
                 self._subs.append(s.declare_subscriber(key, self._on_sample))
             self._token = s.liveliness().declare_token(k.alive)
         est = estimate_state(self.params, self.backend.read())
-        self.controller.reset(est)
+        self._active.reset(est)
         self._enter(self.mode, est, reason="start")
         self._started = True
 
@@ -179,7 +186,10 @@ class OnboardService:
         output: ControlOutput | None = None
         saturated = False
         if self.mode in FLYING:
-            output = self.controller.compute(est, ref, dt)
+            # The controller gets the time that really passed since the last measurement: in
+            # realtime a late tick is followed by catch-up ticks only microseconds apart.
+            elapsed = dt if self._last_stamp is None else est.stamp - self._last_stamp
+            output = self._active.compute(est, ref, elapsed)
             alloc = self.allocator.allocate(output.wrench)
             saturated = alloc.saturated
             act = Actuation(
@@ -192,6 +202,7 @@ class OnboardService:
         else:
             hold = est.theta if self.mode is Mode.ESTOP else np.array(self.params.arm.theta_stow)
             act = disarmed_actuation(hold, ref.gripper)
+        self._last_stamp = est.stamp
         self.backend.write(act)
         tick_ms = (time.perf_counter() - t0) * 1e3
         self._publish(now, est, ref, output, act, saturated, tick_ms, period)
@@ -263,6 +274,9 @@ class OnboardService:
         self._status(statuses, StatusCode.ACCEPTED, verdict.reason, key=key, ref=cmd)
 
     # --- modes -----------------------------------------------------------------------------
+    def _controller_for(self, mode: Mode) -> Controller:
+        return self.base_controller if mode in (Mode.HOVER, Mode.LAND) else self.controller
+
     def _height_above_landed(self, est: StateEstimate) -> float:
         return float(est.base_pos[2] - self.safety.ground_z - self.params.base.gear_height)
 
@@ -270,9 +284,13 @@ class OnboardService:
         prev = self.mode
         self.mode = mode
         arm = self.params.arm
+        incoming = self._controller_for(mode)
+        if incoming is not self._active:
+            incoming.reset(est)  # no stale integrators or warm start from its last use
+            self._active = incoming
         if mode is Mode.HOVER and (prev is not Mode.HOVER or self.shaper.current is None):
             if prev in (Mode.DISARMED, Mode.ESTOP):
-                self.controller.reset(est)
+                self._active.reset(est)
             # Start from where the EE is, with theta_ref where the arm is.
             self.shaper.reset(Reference(est.ee_pos.copy(), est.ee_R.copy(), est.theta.copy()))
             airborne = self._height_above_landed(est) > 0.08
@@ -350,7 +368,9 @@ class OnboardService:
         if mode is Mode.HOLD:
             return self._hold_goal
         if mode is Mode.LAND:
-            floor = self.safety.ground_z + self.params.base.gear_height - 0.05
+            # Slightly below touching: contact is certain, and the EE goal (stowed arm) stays
+            # reachable above the floor, which the MPC keeps the arm off.
+            floor = self.safety.ground_z + self.params.base.gear_height - 0.02
             self._land_base_z = max(self._land_base_z - self.safety.land_speed * dt, floor)
             base_p = np.array([*self._land_base_xy, self._land_base_z])
             return self._goal_from_base(
@@ -440,7 +460,7 @@ class OnboardService:
         tel = msg.Telemetry(
             seq=self._seq["telemetry"],
             stamp=now,
-            controller=self.controller.name,
+            controller=self._active.name,
             mode=self.mode,
             tick_ms=tick_ms,
             period_ms=period * 1e3,

@@ -11,7 +11,8 @@ from flyinghand.shared.vehicle import GRAVITY
 DT = 0.01
 
 
-def _estimate(pos, vel, theta, w=np.zeros(3)):
+def _estimate(pos, vel, theta, w=None):
+    w = np.zeros(3) if w is None else w
     return StateEstimate(0.0, pos, np.eye(3), vel, w, theta, 0.0, np.zeros(3), np.eye(3))
 
 

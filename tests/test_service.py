@@ -163,3 +163,41 @@ def test_take_off_track_and_land_from_the_ground(params):
         if svc.mode is Mode.DISARMED:
             break
     assert svc.mode is Mode.DISARMED
+
+
+def test_default_stack_takes_off_tracks_with_the_mpc_and_lands(params):
+    """The CLI's stack: MPC + L1 tracks, the cascaded PID takes off, hovers and lands."""
+    from flyinghand.onboard.app import make_onboard_controller
+
+    clock = LockstepClock(0.01)
+    twin = TwinBackend(params, clock, TwinConfig(start="ground", cameras=False))
+    svc = OnboardService(
+        params,
+        twin,
+        clock,
+        make_onboard_controller("mpc", params),
+        base_controller=BaselineController(params),
+    )
+    svc.start()
+    pilot = InProcessPilot(svc)
+    pilot.mode("arm")
+    svc.tick()
+    _fly(svc, pilot, twin, lambda: svc.shaper.current.ee_pos, 8.0)
+    here = svc.shaper.current.ee_pos.copy()
+    pilot.target(here)
+    pilot.mode("track")
+    svc.tick()
+    assert svc.mode is Mode.TRACKING
+    goal = here + np.array([0.2, 0.1, 0.1])
+    errors = _fly(svc, pilot, twin, goal, 6.0)
+    assert np.linalg.norm(errors[-1]) < 0.03
+    rec = svc.tick()
+    assert rec.output.predicted_ee.shape == (101, 3)  # the MPC's horizon
+    pilot.mode("land")
+    for _ in range(1500):
+        pilot.target(goal)
+        svc.tick()
+        assert not twin.crashed()
+        if svc.mode is Mode.DISARMED:
+            break
+    assert svc.mode is Mode.DISARMED

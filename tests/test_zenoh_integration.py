@@ -93,7 +93,8 @@ def test_follows_targets_with_state_at_100hz_and_cameras_at_the_set_rate(onboard
         assert abs(rate - 20.0) < 2.0, f"camera {cam} at {rate:.1f} Hz"
         frame = link.cameras[cam].latest
         assert frame.width == 640 and frame.jpeg[:2] == b"\xff\xd8"
-    assert link.telemetry.latest.controller == "baseline"
+    assert link.telemetry.latest.controller == "mpc+l1"
+    assert len(link.telemetry.latest.predicted_ee) == 101  # the MPC horizon, every tick
 
 
 def test_rejections_over_the_wire_name_the_reason_and_flight_goes_on(onboard):

@@ -44,7 +44,6 @@ class MPCController(Controller):
                 self._walls[4 * k : 4 * k + 4] = [*(n / np.linalg.norm(n)), config.walls[k][3]]
             else:
                 self._walls[4 * k : 4 * k + 4] = [0.0, 0.0, 1.0, 1e3]  # inactive
-        self._shift = config.control_period / config.dt
         self._failures = 0
         self._initialised = False
         self.last_result = None
@@ -88,8 +87,9 @@ class MPCController(Controller):
         p[:, P["floor"]] = floor_z
         p[:, P["walls"]] = self._walls
 
-    def _shift_guess(self) -> None:
-        s = self._shift
+    def _shift_guess(self, elapsed: float) -> None:
+        # Advance the plan by the time that passed (one control period in lockstep).
+        s = float(np.clip(elapsed / self.config.dt, 0.0, 1.0))
         xb, ub = self.solver.xbar, self.solver.ubar
         xb[:-1] += s * (xb[1:] - xb[:-1])
         ub[:-1] += s * (ub[1:] - ub[:-1])
@@ -134,7 +134,7 @@ class MPCController(Controller):
             qp_ms=result.qp_ms,
             iterations=result.iterations,
         )
-        self._shift_guess()
+        self._shift_guess(dt)
         return out
 
 
