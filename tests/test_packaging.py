@@ -33,8 +33,15 @@ def test_wheel_installs_under_the_flyinghand_namespace(tmp_path):
         "flyinghand/onboard/twin/plant.py",
         "flyinghand/groundstation/cli.py",
         "flyinghand/webui/__init__.py",
+        "flyinghand/onboard/mpc/rti.c",
     ):
         assert required in names
+    # Every source package (a folder with __init__.py) ships: a subpackage missing from
+    # pyproject's list would work in an editable install and break in the wheel.
+    for folder in ("shared", "onboard", "groundstation", "webui"):
+        for init in (ROOT / folder).rglob("__init__.py"):
+            rel = init.relative_to(ROOT).as_posix()
+            assert f"flyinghand/{rel}" in names, rel
     top = {n.split("/")[0] for n in names}
     assert top <= {
         "flyinghand",
