@@ -79,6 +79,8 @@ class ArmParams:
     servo_stiffness: tuple[float, ...]
     servo_damping_ratio: float
     servo_max_torque: tuple[float, ...]
+    servo_max_speed: tuple[float, ...]
+    """Motor speed limit per joint (rad/s)."""
     backlash: float
     """Total gear play per joint (rad)."""
     encoder_counts_per_rev: int
@@ -187,11 +189,15 @@ def _check(p: VehicleParams, path: Path) -> None:
         "link_radius",
         "servo_stiffness",
         "servo_max_torque",
+        "servo_max_speed",
     ):
         if len(getattr(p.arm, name)) != n:
             raise VehicleParamsError(
                 f"{path}: arm.{name} has {len(getattr(p.arm, name))} entries, expected {n}"
             )
+    for name in ("servo_time_constant", "servo_max_torque", "servo_max_speed"):
+        if min(getattr(p.arm, name)) <= 0:
+            raise VehicleParamsError(f"{path}: arm.{name} must be positive")
     lo, hi = np.array(p.arm.theta_min), np.array(p.arm.theta_max)
     for name in ("theta_default", "theta_stow"):
         q = np.array(getattr(p.arm, name))

@@ -28,6 +28,7 @@ typedef struct {
     int *nxs, *nus, *nbxs, *nbu, *ngs, *nss;
     int *idxbu, **idxs_rev;
     double *theta_lo, *theta_hi; /* bounds of u[idxbu] */
+    double *theta_step; int idx_theta; /* |theta_cmd - theta| <= theta_step: servo speed */
     double *lb, *ub, *lbN, *ubN;  /* constraint bounds, per stage row */
     double Zq, zl;                /* slack penalties */
     /* casadi outputs */
@@ -89,6 +90,7 @@ fh_rti *fh_rti_create(int N, int nx, int nu, int ng, int ngu, int np, int nbu,
     s->idxbu = malloc(nbu * sizeof(int)); memcpy(s->idxbu, idxbu, nbu * sizeof(int));
     s->theta_lo = zeros(nbu); memcpy(s->theta_lo, theta_lo, nbu * sizeof(double));
     s->theta_hi = zeros(nbu); memcpy(s->theta_hi, theta_hi, nbu * sizeof(double));
+    s->theta_step = zeros(nbu); s->idx_theta = -1; /* off until fh_rti_set_theta_step */
     s->lb = zeros(ng); memcpy(s->lb, lb, ng * sizeof(double));
     s->ub = zeros(ng); memcpy(s->ub, ub, ng * sizeof(double));
     s->lbN = zeros(ngN); memcpy(s->lbN, lb + ngu, ngN * sizeof(double));
@@ -212,8 +214,17 @@ int fh_rti_step(fh_rti *s, const double *x0, double *xbar, double *ubar, const d
         }
         double *lbu = s->lbu + k * 4, *ubu = s->ubu + k * 4;
         for (int i = 0; i < 4; i++) {
-            double u = ubar[k * nu + s->idxbu[i]];
-            lbu[i] = s->theta_lo[i] - u; ubu[i] = s->theta_hi[i] - u;
+            double u = ubar[k * nu + s->idxbu[i]], lo = s->theta_lo[i], hi = s->theta_hi[i];
+            if (s->idx_theta >= 0) {
+                /* The servo's speed (theta_cmd - theta) / beta is capped: about the measured
+                 * angle at stage 0, about the linearisation point further on (a box on the
+                 * input, so the QP keeps its size). Clamped so the box never empties. */
+                double th = k == 0 ? x0[s->idx_theta + i] : xbar[k * nx + s->idx_theta + i];
+                double a = th - s->theta_step[i], b = th + s->theta_step[i];
+                lo = a > lo ? (a < hi ? a : hi) : lo;
+                hi = b < hi ? (b > lo ? b : lo) : hi;
+            }
+            lbu[i] = lo - u; ubu[i] = hi - u;
         }
     }
     /* r0 += S0 dx0 (S is nu x nx, column major); stage-0 input rows see C0 dx0. */
@@ -293,6 +304,12 @@ int fh_rti_step(fh_rti *s, const double *x0, double *xbar, double *ubar, const d
         for (int i = 0; i < nx; i++) xbar[(k + 1) * nx + i] += s->dx[i];
     }
     return status;
+}
+
+/* Servo speed limit as a bound on theta_cmd - theta (rad per joint); theta at x[idx_theta]. */
+void fh_rti_set_theta_step(fh_rti *s, const double *step, int idx_theta) {
+    memcpy(s->theta_step, step, 4 * sizeof(double));
+    s->idx_theta = idx_theta;
 }
 
 /* Tune the interior-point method (HPIPM field names: mu0, tol_stat, iter_max, ...). */

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from flyinghand.onboard.mpc.build import build_library
-from flyinghand.onboard.mpc.model import NU, NX
+from flyinghand.onboard.mpc.model import IDX_TH, NU, NX
 from flyinghand.onboard.mpc.ocp import IDX_BX, NG, NG_U, NP, MPCLimits, P, bounds, box_bounds
 from flyinghand.shared.vehicle import VehicleParams
 
@@ -113,6 +113,12 @@ class RTISolver:
         self._lib.fh_rti_set_double.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_double]
         self._lib.fh_rti_set_int.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int]
         self.set("mu0", mu0)
+        # The model's servo speed is (theta_cmd - theta) / beta: capping it at the motor's
+        # no-load speed keeps the planned arm motion one the servos can make.
+        step = np.array(params.arm.servo_max_speed) * np.array(params.arm.servo_time_constant)
+        self._lib.fh_rti_set_theta_step.argtypes = [ctypes.c_void_p, _dp, ctypes.c_int]
+        self._keep.append(step)
+        self._lib.fh_rti_set_theta_step(self._handle, _ptr(step), IDX_TH.start)
         # Primal warm start from the previous QP's solution: 2-3 iterations in closed loop.
         self.set("warm_start", 1)
         self.xbar = np.zeros((N + 1, NX))

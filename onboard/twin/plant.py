@@ -50,6 +50,7 @@ class Plant:
         self._kp = np.array(params.arm.servo_stiffness)
         self._tau_max = np.array(params.arm.servo_max_torque)
         self._beta = np.array(params.arm.servo_time_constant)
+        self._max_step = np.array(params.arm.servo_max_speed) * self.model.opt.timestep
         self._half_play = params.arm.backlash / 2
         M = np.zeros((m.nv, m.nv))
         mujoco.mj_fullM(m, self.data, M)
@@ -120,7 +121,8 @@ class Plant:
         # Servo: motor angle follows the command with delay beta; the link follows the motor
         # through the gear's dead zone.
         target = self.theta_cmd + self.servo_offset
-        self.motor_angle += (target - self.motor_angle) * (dt / self._beta)
+        step = (target - self.motor_angle) * (dt / self._beta)
+        self.motor_angle += np.clip(step, -self._max_step, self._max_step)
         q = d.qpos[self._joint_qpos]
         qd = d.qvel[self._joint_dof]
         torque = self._kp * _dead_zone(self.motor_angle - q, self._half_play) - self._kv * qd
