@@ -79,6 +79,26 @@ def _plot(results: list[dict], trajectory: str, path: Path) -> None:
     plt.close(fig)
 
 
+TARGET_CM = {"setpoint": 1.0, "ellipse": 4.0, "figure8": 4.6}  # the paper's table, rounded up
+
+
+def acceptance(table: dict[str, dict[str, tuple[float, float]]]) -> dict[str, bool]:
+    """The claims of the paper's Experiment I, checked on the mean RMSE per trajectory."""
+    mean = {c: {t: v[0] for t, v in row.items()} for c, row in table.items()}
+    checks: dict[str, bool] = {}
+    if "full" in mean:
+        checks["full_within_paper_rmse"] = all(mean["full"][t] <= TARGET_CM[t] for t in TARGET_CM)
+    if {"full", "wo_l1", "wo_mpc"} <= mean.keys():
+        checks["full_lt_wo_l1_lt_wo_mpc"] = all(
+            mean["full"][t] < mean["wo_l1"][t] < mean["wo_mpc"][t] for t in TARGET_CM
+        )
+    if {"full", "slow_arm"} <= mean.keys():
+        checks["slow_arm_worse_than_full"] = all(
+            mean["slow_arm"][t] > mean["full"][t] for t in TARGET_CM
+        )
+    return checks
+
+
 def run_bench_tracking(args: argparse.Namespace) -> int:
     seeds = list(range(args.seeds))
     controllers = args.controllers or list(CONTROLLERS)
@@ -108,6 +128,9 @@ def run_bench_tracking(args: argparse.Namespace) -> int:
         print(f"| {LABELS[c]} | " + " | ".join(cells) + " |")
     crashed = [r for r in results if r["crashed"]]
     print(f"\ncrashed runs: {len(crashed)}; wall time {wall:.0f} s on {workers} workers")
+    checks = acceptance(table)
+    for name, ok in checks.items():
+        print(f"- {name}: {'holds' if ok else 'FAILS'}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for t in TRAJECTORIES:
@@ -117,6 +140,7 @@ def run_bench_tracking(args: argparse.Namespace) -> int:
         {f"{c}_{t}_rmse_cm_std": table[c][t][1] for c in controllers for t in TRAJECTORIES}
     )
     figures["crashed_runs"] = len(crashed)
+    figures.update({f"check_{k}": v for k, v in checks.items()})
     figures["seeds"] = len(seeds)
     figures["seconds_per_run"] = args.seconds
     if args.json:
