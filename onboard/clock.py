@@ -35,6 +35,12 @@ class Clock(ABC):
     def wait_next_tick(self) -> float:
         """Block until the next tick is due; returns its time."""
 
+    def align(self) -> None:
+        """Make the current time slot the loop's start, so the time spent starting up (backend
+        connect, camera process, MPC build) is not counted as late or skipped ticks. Lockstep
+        time only moves with ticks, so there is nothing to align."""
+        return None
+
 
 class LockstepClock(Clock):
     def now(self) -> float:
@@ -64,6 +70,9 @@ class RealtimeClock(Clock):
 
     def now(self) -> float:
         return self._time() - self._t0
+
+    def align(self) -> None:
+        self.tick = int(self.now() / self.period)
 
     def wait_next_tick(self) -> float:
         self.tick += 1

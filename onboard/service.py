@@ -133,6 +133,7 @@ class OnboardService:
         est = estimate_state(self.params, self.backend.read())
         self._active.reset(est)
         self._enter(self.mode, est, reason="start")
+        self.clock.align()
         self._started = True
 
     def _on_sample(self, sample: zenoh.Sample) -> None:

@@ -45,3 +45,15 @@ def test_bad_mode_and_period_are_named():
         make_clock("warp", 0.01)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="period must be > 0"):
         LockstepClock(0.0)
+
+
+def test_align_forgives_the_start_up_time():
+    """A slow start (camera process, MPC build) is not reported as late or skipped ticks."""
+    ft = FakeTime()
+    c = RealtimeClock(0.01, time_fn=ft.time, sleep_fn=ft.sleep)
+    ft.t += 0.5  # start-up took 50 periods
+    c.align()
+    start = c.now()
+    c.wait_next_tick()
+    assert c.late_ticks == 0 and c.overruns == 0
+    assert 0.0 < c.now() - start <= 0.0101  # the next slot, not a burst of stale ones

@@ -7,12 +7,14 @@ import time
 
 import mujoco
 import numpy as np
+from flyinghand.onboard.app import make_onboard_controller
 from flyinghand.onboard.baseline import BaselineController
 from flyinghand.onboard.clock import RealtimeClock
 from flyinghand.onboard.service import OnboardService, TickRecord
 from flyinghand.onboard.twin.cameras import CameraRig
 from flyinghand.onboard.twin.plant import Plant
 from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
+from flyinghand.shared import messages as msg
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.transport import TransportConfig, open_session
@@ -67,22 +69,39 @@ def _loop(params, seconds: float) -> dict[str, float]:
     clock = RealtimeClock(0.01)
     backend = TwinBackend(params, clock, TwinConfig(start="hover", threaded_cameras=True))
     session = open_session(TransportConfig(listen=("tcp/127.0.0.1:0",)))
+    # The default stack, tracking: MPC + L1 flies, the baseline waits for HOVER/LAND.
     service = OnboardService(
-        params, backend, clock, BaselineController(params), session=session, initial_mode=Mode.HOVER
+        params,
+        backend,
+        clock,
+        make_onboard_controller("mpc", params),
+        base_controller=BaselineController(params),
+        session=session,
+        initial_mode=Mode.HOVER,
     )
     periods: list[float] = []
     ticks: list[float] = []
 
+    modes: list[Mode] = []
+
     def record(rec: TickRecord) -> None:
         ticks.append(rec.tick_ms)
+        modes.append(rec.mode)
 
     service.on_tick.append(record)
     service.start()
     last = None
     frames = 0
     n = int(seconds / clock.period)
+    ee_hover = backend.config.hover_ee
     try:
-        for _ in range(n):
+        for i in range(n):
+            if i % 5 == 0:  # a ground station streaming targets at 20 Hz
+                target = msg.EETarget(seq=i, stamp=clock.now(), ee_pos=ee_hover)
+                service.submit(service.keys.ee_target, msg.encode(target))
+            if i == 1:
+                track = msg.ModeCommand(seq=0, request="track")
+                service.submit(service.keys.mode_cmd, msg.encode(track))
             rec = service.tick()
             if last is not None:
                 periods.append((rec.t - last) * 1e3)
@@ -100,6 +119,7 @@ def _loop(params, seconds: float) -> dict[str, float]:
         "loop_late_ticks": clock.late_ticks,
         "loop_camera_frames_per_s": frames / seconds,
         "loop_seconds": seconds,
+        "loop_tracking_fraction": modes.count(Mode.TRACKING) / max(len(modes), 1),
     }
 
 
