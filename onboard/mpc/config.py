@@ -34,7 +34,12 @@ class MPCWeights:
     Q_tilt: float = 2.0
     """Not in the paper: keeps base roll/pitch from drifting along the task's null space."""
     Q_force: float = 0.03
-    Q_torque: float = 0.1
+    Q_torque: float = 0.02
+    """On the mass-normalised torque J^-1 tau. The paper's 0.1 made torque 20x dearer than
+    force per unit acceleration here (J ~ 0.22 kg m^2): the base then yielded to the plant's
+    1-2 cm CoM offset (0.7-1.4 N m the model does not know), tilting 25 deg within 1.5 s,
+    and the MPC without L1 crashed on every seed. At 0.02 it flies every seed, and the full
+    controller tracks better too (`flyinghand bench tracking`)."""
     Q_theta_cmd: float = 0.5
     """Weight on theta_cmd - theta_hat. The paper lists 6 input weights for a 10-D input; the
     torque weight 0.1 on the joint command let the arm loop fight the servo lag and the base
