@@ -40,11 +40,13 @@ class MPCWeights:
     1-2 cm CoM offset (0.7-1.4 N m the model does not know), tilting 25 deg within 1.5 s,
     and the MPC without L1 crashed on every seed. At 0.02 it flies every seed, and the full
     controller tracks better too (`flyinghand bench tracking`)."""
-    Q_theta_cmd: float = 0.5
+    Q_theta_cmd: float = 2.5
     """Weight on theta_cmd - theta_hat. The paper lists 6 input weights for a 10-D input; the
     torque weight 0.1 on the joint command let the arm loop fight the servo lag and the base
-    on 1 of 3 seeds (divergence within 10-40 s, `flyinghand bench tracking`); 0.5 flies every
-    seed. The slow-arm ablation multiplies it by 5."""
+    on 1 of 3 seeds (divergence within 10-40 s). Full controller, seed 1, 60 s, EE RMSE
+    setpoint / figure-8 (cm): 0.5 -> 0.40 / 0.58 (mean of 3 seeds), 2.5 -> 0.33 / 0.51,
+    12.5 -> 0.37 / 0.65: the servos' lag and backlash make a busy arm cost accuracy, a
+    stiff one wastes its reach. The slow-arm ablation multiplies it by 5."""
 
     def vector(self, params: VehicleParams) -> np.ndarray:
         """Residual weights. The wrench weights act on the mass-normalised wrench M^-1 tau
