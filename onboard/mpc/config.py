@@ -31,8 +31,10 @@ class MPCWeights:
     Q_v: float = 0.1
     """On linear and angular base velocity (6 entries)."""
     Q_theta: float = 0.1
-    Q_tilt: float = 2.0
-    """Not in the paper: keeps base roll/pitch from drifting along the task's null space."""
+    Q_tilt: float = 10.0
+    """Not in the paper: keeps base roll/pitch from drifting along the task's null space.
+    Without L1, seed 1 setpoint, 30 s: 2 -> 13.3 cm (60 s), 10 -> 1.97, 50 -> 2.16 cm; the
+    full controller is unchanged at 10 (0.33 cm) and worse at 50 (0.78)."""
     Q_force: float = 0.03
     Q_torque: float = 0.02
     """On the mass-normalised torque J^-1 tau. The paper's 0.1 made torque 20x dearer than
