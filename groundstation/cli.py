@@ -11,6 +11,7 @@ from flyinghand.shared.vehicle import VehicleParamsError
 
 def _parser() -> argparse.ArgumentParser:
     from flyinghand.onboard.app import add_onboard_args
+    from flyinghand.webui.app import add_ground_args
 
     p = argparse.ArgumentParser(
         prog="flyinghand",
@@ -27,11 +28,19 @@ def _parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser(
         "sim",
-        help="run the simulated vehicle (twin + onboard service)",
-        description="Start the MuJoCo twin with its onboard service. The "
-        "ground station UI joins it in a later release.",
+        help="run the simulated vehicle with its ground station UI",
+        description="Start the MuJoCo twin with its onboard service (a child process) and "
+        "the ground station web UI connected to it; prints the URL with the control token.",
     )
     add_onboard_args(sim)
+    add_ground_args(sim, with_connect=False)
+
+    ground = sub.add_parser(
+        "ground",
+        help="run the ground station web UI",
+        description="Serve the operator's web UI (viser) for a vehicle reachable over Zenoh.",
+    )
+    add_ground_args(ground)
 
     bench = sub.add_parser(
         "bench",
@@ -86,10 +95,18 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        if args.command in ("onboard", "sim"):
+        if args.command == "onboard":
             from flyinghand.onboard.app import run_onboard
 
             return run_onboard(args)
+        if args.command == "sim":
+            from flyinghand.webui.app import run_sim
+
+            return run_sim(args)
+        if args.command == "ground":
+            from flyinghand.webui.app import run_ground
+
+            return run_ground(args)
         if args.command == "bench" and args.bench == "twin":
             from flyinghand.onboard.bench.twin import run_bench_twin
 

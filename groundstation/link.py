@@ -46,6 +46,8 @@ class VehicleLink:
         self.telemetry = Stream()
         self.cameras: dict[str, Stream] = {}
         self.statuses: deque[msg.Status] = deque(maxlen=1024)
+        self.status_total = 0
+        """Statuses received since start (the deque keeps the newest 1024)."""
         self._seq = 0
         self._target_pub = self.session.declare_publisher(
             keys.ee_target,
@@ -82,6 +84,7 @@ class VehicleLink:
     def _on_status(self, sample: zenoh.Sample) -> None:
         with contextlib.suppress(msg.MessageError):
             self.statuses.append(msg.decode(sample.payload.to_bytes(), msg.Status))
+            self.status_total += 1
 
     def _on_camera(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]

@@ -1,4 +1,5 @@
 import json
+import re
 import subprocess
 import sys
 
@@ -52,9 +53,12 @@ def test_sim_runs_and_stops_by_itself(free_port):
         "--no-cameras",
         "--listen",
         f"tcp/127.0.0.1:{free_port}",
+        "--port",
+        "0",
     )
     assert r.returncode == 0, r.stderr
     assert "listening on tcp/127.0.0.1" in r.stdout
+    assert re.search(r"ground station: open http://127\.0\.0\.1:\d+/\?token=\S{8,}", r.stdout)
 
 
 def test_bench_twin_prints_a_table_and_writes_json(tmp_path):

@@ -1,0 +1,69 @@
+"""Operator-side logic the web UI shows and obeys: hold-to-confirm, readiness, the link banner.
+
+Plain classes, no UI: the viser layer (``flyinghand.webui``) only wires them to widgets.
+"""
+
+from __future__ import annotations
+
+from flyinghand.shared import messages as msg
+from flyinghand.shared.messages import Mode
+
+
+class HoldConfirm:
+    """Fires once when a button has been held for ``hold_s`` without a gap.
+
+    Fed by the browser's hold events (viser sends them at ``hz`` while the pointer is down):
+    a gap of more than two event periods means the button was released, and the count starts
+    again.
+    """
+
+    def __init__(self, hold_s: float = 1.0, hz: float = 10.0) -> None:
+        self.hold_s = hold_s
+        self.gap_s = 2.0 / hz
+        self._start: float | None = None
+        self._last = -1e9
+        self._fired = False
+
+    def feed(self, now: float) -> bool:
+        if now - self._last > self.gap_s:
+            self._start, self._fired = now, False
+        self._last = now
+        assert self._start is not None
+        if not self._fired and now - self._start >= self.hold_s:
+            self._fired = True
+            return True
+        return False
+
+    def progress(self, now: float) -> float:
+        if self._start is None or now - self._last > self.gap_s:
+            return 0.0
+        return min(1.0, (now - self._start) / self.hold_s)
+
+
+LINK_LOST_S = 0.5
+"""No vehicle state for this long: the link banner shows."""
+
+
+def link_lost(state_age_s: float | None) -> bool:
+    return state_age_s is None or state_age_s > LINK_LOST_S
+
+
+def arm_readiness(
+    state: msg.VehicleState | None, state_age_s: float | None, is_controller: bool
+) -> str | None:
+    """Why the vehicle will not arm now, or None when it will."""
+    if not is_controller:
+        return "watch-only: enter the control token to command"
+    if link_lost(state_age_s) or state is None:
+        return "no state from the vehicle: is the onboard service running?"
+    if state.mode == Mode.ESTOP:
+        return "e-stop latched: reset it (hold) before arming"
+    if state.mode != Mode.DISARMED:
+        return f"already armed ({state.mode})"
+    return None
+
+
+def operator_message(status: msg.Status) -> str:
+    """A status from onboard as one line for the operator: what, and why."""
+    verdict = "accepted" if status.accepted else "REJECTED"
+    return f"{verdict} [{status.code}] {status.reason}".strip()

@@ -1,0 +1,121 @@
+"""Pad mapping and the control lease: the logic under the web UI."""
+
+import numpy as np
+import pytest
+from flyinghand.groundstation.lease import ControlLease, LeaseError
+from flyinghand.groundstation.teleop import (
+    PadMapping,
+    PadState,
+    TargetJog,
+    TeleopConfig,
+    shape_axis,
+)
+
+CFG = TeleopConfig()
+
+
+def pad(axes=(0, 0, 0, 0), pressed=(), stamp=0.0):
+    buttons = [False] * 17
+    for i in pressed:
+        buttons[i] = True
+    return PadState(tuple(float(a) for a in axes), tuple(buttons), stamp)
+
+
+def test_deadzone_and_expo():
+    assert shape_axis(0.1, CFG) == 0.0
+    assert shape_axis(1.0, CFG) == pytest.approx(1.0)
+    assert shape_axis(-1.0, CFG) == pytest.approx(-1.0)
+    half = shape_axis(0.56, CFG)  # half-way past the deadzone: 0.5 * 0.5 + 0.5 * 0.125
+    assert half == pytest.approx(0.3125)
+    assert shape_axis(float("nan"), CFG) == 0.0
+    assert shape_axis(3.0, CFG) == pytest.approx(1.0)
+
+
+def test_target_moves_only_while_the_deadman_is_held():
+    jog = TargetJog(np.zeros(3), np.eye(3))
+    dead = PadMapping().deadman
+    assert not jog.step(pad(axes=(0, -1, 0, 0)), now=0.0, dt=0.1)  # stick, no deadman
+    assert np.all(jog.pos == 0)
+    assert jog.step(pad(axes=(0, -1, 0, 0), pressed=[dead]), now=0.0, dt=0.1)
+    assert jog.pos == pytest.approx([0.03, 0.0, 0.0])  # full forward at 0.3 m/s for 0.1 s
+    before = jog.pos.copy()
+    assert not jog.step(pad(axes=(0, -1, 0, 0)), now=0.1, dt=0.1)  # released: frozen
+    assert np.all(jog.pos == before)
+
+
+def test_a_stale_reading_freezes_the_target():
+    jog = TargetJog(np.zeros(3), np.eye(3))
+    held = pad(axes=(0, 0, 0, -1), pressed=[PadMapping().deadman], stamp=0.0)
+    assert jog.step(held, now=0.1, dt=0.05)
+    z = jog.pos[2]
+    assert not jog.step(held, now=0.5, dt=0.05)  # the same reading, 0.5 s later: no input
+    assert jog.pos[2] == z
+
+
+def test_yaw_rotates_about_world_z_and_gripper_is_clamped():
+    m = PadMapping()
+    jog = TargetJog(np.zeros(3), np.eye(3))
+    for _ in range(10):
+        jog.step(pad(axes=(0, 0, -1, 0), pressed=[m.deadman, m.gripper_close]), now=0, dt=0.1)
+    yaw = np.arctan2(jog.R[1, 0], jog.R[0, 0])
+    assert yaw == pytest.approx(0.8, abs=1e-9)
+    assert jog.gripper == 1.0
+    assert jog.estop_pressed(pad(pressed=[m.estop]))
+
+
+def test_lease_needs_the_token_and_an_explicit_take_over():
+    lease = ControlLease("s3cret-token")
+    with pytest.raises(LeaseError, match="wrong control token"):
+        lease.acquire(1, "guess")
+    lease.acquire(1, "s3cret-token")
+    assert lease.is_controller(1)
+    with pytest.raises(LeaseError, match="client 1 has control"):
+        lease.acquire(2, "s3cret-token")
+    lease.acquire(2, "s3cret-token", take_over=True)
+    assert lease.is_controller(2) and not lease.is_controller(1)
+    with pytest.raises(LeaseError, match="watch-only"):
+        lease.require_controller(1, "arming")
+    lease.release(1)  # not the holder: no effect
+    assert lease.holder == 2
+    lease.release(2)
+    assert lease.holder is None
+
+
+def test_hold_to_confirm_fires_once_after_a_continuous_hold():
+    from flyinghand.groundstation.cockpit import HoldConfirm
+
+    h = HoldConfirm(hold_s=1.0, hz=10.0)
+    fired = [h.feed(t / 10) for t in range(0, 15)]  # 1.4 s of events at 10 Hz
+    assert fired.count(True) == 1 and fired.index(True) == 10
+    # Released (a 0.5 s gap), then a short press: nothing.
+    assert not any(h.feed(2.0 + t / 10) for t in range(5))
+
+
+def test_readiness_names_why_the_vehicle_will_not_arm():
+    from flyinghand.groundstation.cockpit import arm_readiness
+    from flyinghand.shared import messages as msg
+    from flyinghand.shared.messages import Mode
+
+    def state(mode):
+        z3, q = (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)
+        return msg.VehicleState(
+            seq=0,
+            stamp=0.0,
+            mode=mode,
+            base_pos=z3,
+            base_quat=q,
+            base_vel=(0.0,) * 6,
+            theta=(0.0,) * 4,
+            ee_pos=z3,
+            ee_quat=q,
+            gripper=0.0,
+            ee_target_pos=z3,
+            ee_target_quat=q,
+        )
+
+    assert "watch-only" in arm_readiness(state(Mode.DISARMED), 0.0, False)
+    assert "no state" in arm_readiness(None, None, True)
+    assert "no state" in arm_readiness(state(Mode.DISARMED), 2.0, True)
+    assert "e-stop" in arm_readiness(state(Mode.ESTOP), 0.0, True)
+    assert "already armed" in arm_readiness(state(Mode.HOVER), 0.0, True)
+    assert arm_readiness(state(Mode.DISARMED), 0.0, True) is None

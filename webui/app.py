@@ -1,0 +1,112 @@
+"""``flyinghand ground`` and ``flyinghand sim``: assemble link, lease and UI from arguments.
+
+``sim`` runs the onboard service (twin backend) as a child process and the ground station in
+this one, as on a real vehicle: the two share nothing but Zenoh, so the onboard loop keeps its
+own core and its failsafes see a dead ground station exactly as they would in the field.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from flyinghand.groundstation.lease import new_token
+from flyinghand.groundstation.link import VehicleLink
+from flyinghand.shared.keys import Keys
+from flyinghand.shared.transport import DEFAULT_ENDPOINT, TransportConfig
+from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH, load_vehicle_params
+
+
+def add_ground_args(p: argparse.ArgumentParser, *, with_connect: bool = True) -> None:
+    if with_connect:
+        p.add_argument(
+            "--connect",
+            action="append",
+            metavar="ENDPOINT",
+            help=f"Zenoh endpoint of the vehicle (repeatable; default {DEFAULT_ENDPOINT})",
+        )
+        p.add_argument("--vehicle-id", default="uam0", help="vehicle id in the key expressions")
+        p.add_argument("--params", default=DEFAULT_PARAMS_PATH, help="vehicle parameter file")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address the web UI binds (default 127.0.0.1; 0.0.0.0 serves every interface)",
+    )
+    p.add_argument("--port", type=int, default=8080, help="web UI port (0: any free port)")
+    p.add_argument(
+        "--token", default=None, help="control token (default: a random one, printed in the URL)"
+    )
+
+
+def open_station(args: argparse.Namespace, connect: list[str]):
+    from flyinghand.webui.station import GroundStation
+
+    params = load_vehicle_params(args.params)
+    link = VehicleLink(TransportConfig(connect=tuple(connect)), Keys(args.vehicle_id))
+    station = GroundStation(
+        link, params, token=args.token or new_token(), host=args.host, port=args.port
+    )
+    station.start()
+    return link, station
+
+
+def _serve_until_signal(station, extra_alive=lambda: True) -> None:
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    try:
+        while not done.is_set() and extra_alive():
+            done.wait(0.2)
+    except KeyboardInterrupt:
+        pass
+
+
+def run_ground(args: argparse.Namespace) -> int:
+    link, station = open_station(args, args.connect or [DEFAULT_ENDPOINT])
+    print(f"ground station: open {station.url}", flush=True)
+    try:
+        _serve_until_signal(station)
+    finally:
+        station.close()
+        link.close()
+    return 0
+
+
+def run_sim(args: argparse.Namespace) -> int:
+    endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
+    cmd = [sys.executable, "-m", "flyinghand.groundstation.cli", "onboard"]
+    for name in ("clock", "vehicle_id", "params", "seed", "start", "camera_rate", "controller"):
+        cmd += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
+    for ep in args.listen or [DEFAULT_ENDPOINT]:
+        cmd += ["--listen", ep]
+    if args.no_cameras:
+        cmd.append("--no-cameras")
+    if args.duration is not None:
+        cmd += ["--duration", str(args.duration)]
+    onboard = subprocess.Popen(cmd)
+    try:
+        time.sleep(0.5)
+        if onboard.poll() is not None:
+            print(
+                f"flyinghand sim: the onboard service exited ({onboard.returncode})",
+                file=sys.stderr,
+            )
+            return 1
+        link, station = open_station(args, [endpoint])
+        print(f"ground station: open {station.url}", flush=True)
+        try:
+            _serve_until_signal(station, lambda: onboard.poll() is None)
+        finally:
+            station.close()
+            link.close()
+    finally:
+        if onboard.poll() is None:
+            onboard.send_signal(signal.SIGTERM)
+            try:
+                onboard.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                onboard.kill()
+    return 0 if onboard.returncode in (0, -signal.SIGTERM) else 1

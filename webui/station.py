@@ -1,0 +1,354 @@
+"""The ground station's web UI: one viser server, one Zenoh link, one control lease.
+
+Shared by every browser: the 3D scene, the camera feeds, the status line. Per browser: the
+control panel (token, take-over, modes, e-stop), because viser widgets are shared state and a
+token typed into a shared field would show in every browser. The logic the panel obeys lives
+in ``flyinghand.groundstation`` (lease, cockpit, teleop); this module only wires it.
+
+Browser glue (the one place this relies on viser internals, pinned at viser 1.1.1 and covered
+by the browser tests): a script sent to each browser reads ``?token=`` from the page URL and
+fills the panel's token field, polls ``navigator.getGamepads()`` into a hidden field, and maps
+the Escape key to the e-stop button; camera JPEGs are passed to the image widget as they came
+from the vehicle, without re-encoding.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import viser
+from flyinghand.groundstation.cockpit import HoldConfirm, arm_readiness, link_lost
+from flyinghand.groundstation.lease import ControlLease, LeaseError
+from flyinghand.groundstation.link import Stream, VehicleLink
+from flyinghand.groundstation.teleop import PadState, TargetJog
+from flyinghand.onboard.safety import SafetyConfig
+from flyinghand.shared import messages as msg
+from flyinghand.shared.messages import Mode
+from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix
+from flyinghand.shared.vehicle import VehicleParams
+from flyinghand.webui.scene import VehicleScene
+from viser import _messages as viser_messages
+
+CAMERAS = ("base", "ee")
+FOLLOW_MODES = (Mode.DISARMED, Mode.LAND, Mode.ESTOP)
+"""In these modes the target follows the vehicle's EE, so tracking starts without a jump."""
+
+_BROWSER_GLUE = """
+(() => {
+  const send = (uuid, value) => {
+    const m = window.__viserMutable;
+    if (!m || !m.sendMessage) { setTimeout(() => send(uuid, value), 100); return; }
+    m.sendMessage({type: "GuiUpdateMessage", uuid: uuid, updates: {value: value}});
+  };
+  const token = new URLSearchParams(window.location.search).get("token");
+  if (token) send("%(token)s", token);
+  if (window.__fhGlue) { clearInterval(window.__fhGlue.pad); }
+  window.__fhGlue = {
+    pad: setInterval(() => {
+      if (document.hidden) return;  // a hidden tab sends nothing: the target freezes
+      const pads = navigator.getGamepads ? Array.from(navigator.getGamepads()) : [];
+      const p = pads.find((g) => g && g.connected);
+      if (!p) return;
+      send("%(pad)s", JSON.stringify({
+        axes: Array.from(p.axes),
+        buttons: Array.from(p.buttons).map((b) => !!(b && b.pressed)),
+      }));
+    }, 20),
+  };
+  window.addEventListener("keydown", (e) => {
+    if (e.key === "Escape") send("%(estop)s", true);
+  });
+})();
+"""
+
+
+@dataclass
+class ClientPanel:
+    """One browser's controls and what it last sent."""
+
+    client: viser.ClientHandle
+    role: viser.GuiMarkdownHandle
+    readiness: viser.GuiMarkdownHandle
+    token: viser.GuiInputHandle
+    pad_field: viser.GuiInputHandle
+    estop: viser.GuiButtonHandle
+    holds: dict[str, HoldConfirm] = field(default_factory=dict)
+    pad: PadState | None = None
+
+
+class GroundStation:
+    def __init__(
+        self,
+        link: VehicleLink,
+        params: VehicleParams,
+        *,
+        token: str,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        safety: SafetyConfig = SafetyConfig(),
+        rate_hz: float = 30.0,
+    ) -> None:
+        self.link = link
+        self.params = params
+        self.lease = ControlLease(token)
+        self.safety = safety
+        self.period = 1.0 / rate_hz
+        self.server = viser.ViserServer(host=host, port=port, label="flyinghand ground station")
+        self.host, self.port = host, self.server.get_port()
+        self.scene = VehicleScene(
+            self.server.scene, params, (safety.workspace_lo, safety.workspace_hi)
+        )
+        gui = self.server.gui
+        self.banner = gui.add_markdown("**connecting to the vehicle...**")
+        self.status_line = gui.add_markdown("")
+        self.images = {
+            name: gui.add_image(np.zeros((48, 64, 3), np.uint8), label=f"{name} camera")
+            for name in CAMERAS
+        }
+        self.camera_line = gui.add_markdown("")
+        self.messages = gui.add_markdown("")
+        self._frame_seen = dict.fromkeys(CAMERAS, -1)
+        self._status_seen = 0
+        self._log: list[str] = []
+        self.panels: dict[int, ClientPanel] = {}
+        self._lock = threading.Lock()
+        self.jog = TargetJog(np.array([0.0, 0.0, 1.3]), np.eye(3))
+        self.target_ready = False
+        self._commands = 0
+        self.scene.gizmo.on_update(self._on_gizmo)
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="ground-ui", daemon=True)
+
+    # --- lifecycle -------------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/?token={self.lease._token}"
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+        self.server.stop()
+
+    # --- per-browser panel -----------------------------------------------------------------
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        g = client.gui
+        with g.add_folder("Control"):
+            role = g.add_markdown("watch-only")
+            token = g.add_text("control token", initial_value="")
+            take = g.add_button("Take control", hint="replaces the browser that has control")
+            readiness = g.add_markdown("")
+            buttons = {
+                "arm": g.add_button("Arm + take off (hold 1 s)", color="green"),
+                "track": g.add_button("Track target"),
+                "hold": g.add_button("Hold"),
+                "land": g.add_button("Land (hold 1 s)", color="orange"),
+                "disarm": g.add_button("Disarm (hold 1 s)"),
+                "reset": g.add_button("Reset e-stop (hold 1 s)"),
+            }
+            estop = g.add_button("E-STOP (Esc)", color="red")
+        pad_field = g.add_text("gamepad", initial_value="", visible=False)
+        panel = ClientPanel(client, role, readiness, token, pad_field, estop)
+        with self._lock:
+            self.panels[client.client_id] = panel
+
+        token.on_update(lambda _: self._acquire(panel, take_over=False))
+        take.on_click(lambda _: self._acquire(panel, take_over=True))
+        estop.on_click(lambda _: self._estop(f"e-stop from browser {client.client_id}"))
+        for request in ("track", "hold"):
+            buttons[request].on_click(lambda _, r=request: self._command(panel, r))
+        for request in ("arm", "land", "disarm", "reset"):
+            panel.holds[request] = HoldConfirm(hold_s=1.0, hz=10.0)
+            buttons[request].on_hold(lambda _, r=request: self._held(panel, r), callback_hz=10.0)
+        pad_field.on_update(lambda _: self._on_pad(panel))
+        glue = _BROWSER_GLUE % {
+            "token": token._impl.uuid,
+            "pad": pad_field._impl.uuid,
+            "estop": estop._impl.uuid,
+        }
+        client._websock_connection.queue_message(viser_messages.RunJavascriptMessage(glue))
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            self.panels.pop(client.client_id, None)
+        self.lease.release(client.client_id)
+
+    def _notify(self, panel: ClientPanel, title: str, body: str, *, error: bool = True) -> None:
+        panel.client.add_notification(
+            title, body, auto_close_seconds=5.0, color="red" if error else "blue"
+        )
+
+    def _acquire(self, panel: ClientPanel, *, take_over: bool) -> None:
+        try:
+            self.lease.acquire(panel.client.client_id, panel.token.value, take_over=take_over)
+        except LeaseError as e:
+            self._notify(panel, "Control", str(e))
+
+    def _command(self, panel: ClientPanel, request: msg.ModeRequest) -> None:
+        try:
+            self.lease.require_controller(panel.client.client_id, f"'{request}'")
+        except LeaseError as e:
+            self._notify(panel, "Watch-only", str(e))
+            return
+        if request == "arm":
+            why = arm_readiness(*self._state(), True)
+            if why is not None:
+                self._notify(panel, "Will not arm", why)
+                return
+        if request == "track":
+            self._follow_vehicle(force=True)
+        self.link.send_mode(request)
+        self._commands += 1
+
+    def _held(self, panel: ClientPanel, request: msg.ModeRequest) -> None:
+        if panel.holds[request].feed(time.monotonic()):
+            self._command(panel, request)
+
+    def _estop(self, why: str) -> None:
+        """Anyone may stop the vehicle: no lease check, sent at once."""
+        self.link.send_mode("estop")
+        self._log_line(f"sent ESTOP ({why})")
+
+    def _on_pad(self, panel: ClientPanel) -> None:
+        try:
+            data = json.loads(panel.pad_field.value)
+            axes = tuple(float(a) for a in data["axes"])
+            buttons = tuple(bool(b) for b in data["buttons"])
+        except (ValueError, KeyError, TypeError):
+            return  # a malformed reading is no input: the target stays where it is
+        panel.pad = PadState(axes, buttons, time.monotonic())
+        if self.jog.estop_pressed(panel.pad):
+            self._estop(f"gamepad of browser {panel.client.client_id}")
+
+    # --- target ----------------------------------------------------------------------------
+    def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
+        g = self.scene.gizmo
+        if event.client_id is None or not self.lease.is_controller(event.client_id):
+            # A watch-only browser dragged it: put it back where the commanded target is.
+            g.position = tuple(self.jog.pos)
+            g.wxyz = tuple(matrix_to_quat(self.jog.R))
+            return
+        self.jog.reset(np.array(g.position), quat_to_matrix(np.array(g.wxyz)))
+        self.target_ready = True
+
+    def _follow_vehicle(self, *, force: bool = False) -> None:
+        state, age = self._state()
+        if state is None or link_lost(age):
+            return
+        if force or state.mode in FOLLOW_MODES or not self.target_ready:
+            self.jog.reset(np.array(state.ee_pos), quat_to_matrix(np.array(state.ee_quat)))
+            self.target_ready = True
+            g = self.scene.gizmo
+            g.position = tuple(self.jog.pos)
+            g.wxyz = tuple(matrix_to_quat(self.jog.R))
+
+    def _state(self) -> tuple[msg.VehicleState | None, float | None]:
+        return self.link.state.latest, _age(self.link.state)  # type: ignore[return-value]
+
+    # --- loop ------------------------------------------------------------------------------
+    def _run(self) -> None:
+        last = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            try:
+                self._tick(now, now - last)
+            except Exception as e:  # the UI must outlive a bad frame or a closed browser
+                self._log_line(f"UI error: {e!r}")
+            last = now
+            self._stop.wait(max(0.0, self.period - (time.monotonic() - now)))
+
+    def _tick(self, now: float, dt: float) -> None:
+        state, age = self._state()
+        lost = link_lost(age)
+        self.banner.content = (
+            "## ⚠ LINK LOST: no state from the vehicle (it holds, then lands on its own)"
+            if lost
+            else ""
+        )
+        with self.server.atomic():
+            if state is not None and not lost:
+                self.scene.show_state(state)
+                self._follow_vehicle()
+            tel = self.link.telemetry.latest
+            if isinstance(tel, msg.Telemetry):
+                self.scene.show_horizon(tel)
+            self._show_cameras(now)
+        holder = self.lease.holder
+        panel = self.panels.get(holder) if holder is not None else None
+        if panel is not None and self.jog.step(panel.pad, now, dt):
+            g = self.scene.gizmo
+            g.position = tuple(self.jog.pos)
+            g.wxyz = tuple(matrix_to_quat(self.jog.R))
+        if holder is not None and self.target_ready and not lost:
+            self.link.send_target(
+                tuple(float(v) for v in self.jog.pos),
+                tuple(float(v) for v in matrix_to_quat(self.jog.R)),
+                self.jog.gripper,
+            )
+            self.scene.show_commanded(self.jog.pos)
+        self._show_status(state, age, tel)
+        self._show_messages()
+        for p in list(self.panels.values()):
+            ctrl = self.lease.is_controller(p.client.client_id)
+            p.role.content = "**you have control**" if ctrl else "watch-only (e-stop works)"
+            why = arm_readiness(state, age, ctrl)
+            p.readiness.content = "ready to arm" if why is None else f"not ready: {why}"
+
+    def _show_cameras(self, now: float) -> None:
+        parts = []
+        for name in CAMERAS:
+            stream = self.link.cameras.get(name)
+            frame = stream.latest if stream is not None else None
+            if stream is None or not isinstance(frame, msg.CameraFrame):
+                parts.append(f"{name}: no frames")
+                continue
+            if stream.count != self._frame_seen[name]:
+                self._frame_seen[name] = stream.count
+                img = self.images[name]
+                # Pass the vehicle's JPEG through (viser 1.1.1 image props): no decode and
+                # re-encode on the ground, 0.2 ms instead of 1.3 ms per 640x480 frame.
+                img._format = "jpeg"
+                img._data = frame.jpeg
+            parts.append(f"{name}: {stream.rate_hz():.1f} fps, {1e3 * (_age(stream) or 0):.0f} ms")
+        self.camera_line.content = " · ".join(parts)
+
+    def _show_status(self, state, age, tel) -> None:
+        if state is None:
+            self.status_line.content = "no vehicle state yet"
+            return
+        latency = ""
+        if state.target_ack_stamp >= 0:
+            latency = f" · command→ack {1e3 * (self.link.now() - state.target_ack_stamp):.0f} ms"
+        solve = ""
+        if isinstance(tel, msg.Telemetry):
+            solve = f" · EE error {100 * tel.ee_error_m:.1f} cm · solve {tel.solve_ms:.1f} ms"
+        self.status_line.content = (
+            f"**{state.mode}** · state {self.link.state.rate_hz():.0f} Hz{latency}{solve}"
+        )
+
+    def _show_messages(self) -> None:
+        total, statuses = self.link.status_total, list(self.link.statuses)
+        new = statuses[len(statuses) - min(total - self._status_seen, len(statuses)) :]
+        for st in new:
+            if not st.accepted or st.code == msg.StatusCode.MODE_CHANGED:
+                verdict = "" if st.accepted else "REJECTED "
+                self._log_line(f"{verdict}[{st.code}] {st.reason}")
+        self._status_seen = total
+        self.messages.content = "\n\n".join(self._log[-6:])
+
+    def _log_line(self, line: str) -> None:
+        self._log.append(f"`{time.strftime('%H:%M:%S')}` {line}")
+        del self._log[:-50]
+
+
+def _age(stream: Stream) -> float | None:
+    return time.monotonic() - stream.arrivals[-1] if stream.arrivals else None
