@@ -90,6 +90,8 @@ def run_sim(args: argparse.Namespace) -> int:
     try:
         time.sleep(0.5)
         if onboard.poll() is not None:
+            if onboard.returncode == 0:
+                return 0  # a short --duration already ran out
             print(
                 f"flyinghand sim: the onboard service exited ({onboard.returncode})",
                 file=sys.stderr,
