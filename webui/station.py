@@ -76,6 +76,7 @@ class ClientPanel:
     token: viser.GuiInputHandle
     pad_field: viser.GuiInputHandle
     estop: viser.GuiButtonHandle
+    notice: viser.GuiMarkdownHandle
     holds: dict[str, HoldConfirm] = field(default_factory=dict)
     pad: PadState | None = None
 
@@ -124,6 +125,9 @@ class GroundStation:
         self.server.on_client_disconnect(self._on_disconnect)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="ground-ui", daemon=True)
+        # Targets go out from their own thread: drawing (scene updates, a new browser's first
+        # sync) must never delay a command long enough for the onboard failsafe to trip.
+        self._sender = threading.Thread(target=self._send_loop, name="ground-cmd", daemon=True)
 
     # --- lifecycle -------------------------------------------------------------------------
     @property
@@ -132,11 +136,13 @@ class GroundStation:
 
     def start(self) -> None:
         self._thread.start()
+        self._sender.start()
 
     def close(self) -> None:
         self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
+        for t in (self._thread, self._sender):
+            if t.is_alive():
+                t.join(timeout=2.0)
         self.server.stop()
 
     # --- per-browser panel -----------------------------------------------------------------
@@ -156,8 +162,9 @@ class GroundStation:
                 "reset": g.add_button("Reset e-stop (hold 1 s)"),
             }
             estop = g.add_button("E-STOP (Esc)", color="red")
+            notice = g.add_markdown("")
         pad_field = g.add_text("gamepad", initial_value="", visible=False)
-        panel = ClientPanel(client, role, readiness, token, pad_field, estop)
+        panel = ClientPanel(client, role, readiness, token, pad_field, estop, notice)
         with self._lock:
             self.panels[client.client_id] = panel
 
@@ -183,6 +190,7 @@ class GroundStation:
         self.lease.release(client.client_id)
 
     def _notify(self, panel: ClientPanel, title: str, body: str, *, error: bool = True) -> None:
+        panel.notice.content = f"**{title}**: {body}"
         panel.client.add_notification(
             title, body, auto_close_seconds=5.0, color="red" if error else "blue"
         )
@@ -197,7 +205,7 @@ class GroundStation:
         try:
             self.lease.require_controller(panel.client.client_id, f"'{request}'")
         except LeaseError as e:
-            self._notify(panel, "Watch-only", str(e))
+            self._notify(panel, "Refused", str(e))
             return
         if request == "arm":
             why = arm_readiness(*self._state(), True)
@@ -237,7 +245,8 @@ class GroundStation:
             g.position = tuple(self.jog.pos)
             g.wxyz = tuple(matrix_to_quat(self.jog.R))
             return
-        self.jog.reset(np.array(g.position), quat_to_matrix(np.array(g.wxyz)))
+        with self._lock:
+            self.jog.reset(np.array(g.position), quat_to_matrix(np.array(g.wxyz)))
         self.target_ready = True
 
     def _follow_vehicle(self, *, force: bool = False) -> None:
@@ -245,7 +254,8 @@ class GroundStation:
         if state is None or link_lost(age):
             return
         if force or state.mode in FOLLOW_MODES or not self.target_ready:
-            self.jog.reset(np.array(state.ee_pos), quat_to_matrix(np.array(state.ee_quat)))
+            with self._lock:
+                self.jog.reset(np.array(state.ee_pos), quat_to_matrix(np.array(state.ee_quat)))
             self.target_ready = True
             g = self.scene.gizmo
             g.position = tuple(self.jog.pos)
@@ -266,6 +276,23 @@ class GroundStation:
             last = now
             self._stop.wait(max(0.0, self.period - (time.monotonic() - now)))
 
+    def _send_loop(self) -> None:
+        """Stream the commanded target at the UI rate while a browser holds control."""
+        while not self._stop.wait(self.period):
+            try:
+                _, age = self._state()
+                if self.lease.holder is None or not self.target_ready or link_lost(age):
+                    continue
+                with self._lock:
+                    pos, R, grip = self.jog.pos.copy(), self.jog.R.copy(), self.jog.gripper
+                self.link.send_target(
+                    tuple(float(v) for v in pos),
+                    tuple(float(v) for v in matrix_to_quat(R)),
+                    grip,
+                )
+            except Exception as e:  # a closed session at shutdown; never kill the thread
+                self._log_line(f"send error: {e!r}")
+
     def _tick(self, now: float, dt: float) -> None:
         state, age = self._state()
         lost = link_lost(age)
@@ -284,16 +311,13 @@ class GroundStation:
             self._show_cameras(now)
         holder = self.lease.holder
         panel = self.panels.get(holder) if holder is not None else None
-        if panel is not None and self.jog.step(panel.pad, now, dt):
+        with self._lock:
+            moved = panel is not None and self.jog.step(panel.pad, now, dt)
+        if moved:
             g = self.scene.gizmo
             g.position = tuple(self.jog.pos)
             g.wxyz = tuple(matrix_to_quat(self.jog.R))
         if holder is not None and self.target_ready and not lost:
-            self.link.send_target(
-                tuple(float(v) for v in self.jog.pos),
-                tuple(float(v) for v in matrix_to_quat(self.jog.R)),
-                self.jog.gripper,
-            )
             self.scene.show_commanded(self.jog.pos)
         self._show_status(state, age, tel)
         self._show_messages()

@@ -1,0 +1,209 @@
+"""The ground station in a real browser (headless Chromium via Playwright), against a real
+onboard service (twin, realtime) in another process, over Zenoh on 127.0.0.1."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from flyinghand.shared.messages import Mode
+
+CHROMIUM = "/usr/bin/chromium"
+ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+pytestmark = pytest.mark.skipif(
+    shutil.which(CHROMIUM) is None, reason=f"{CHROMIUM} missing (apt-get install chromium)"
+)
+
+# A pad whose state the test sets through window.__pad; replaces the browser's Gamepad API.
+FAKE_PAD = """
+window.__pad = {axes: [0, 0, 0, 0], buttons: new Array(17).fill(false)};
+navigator.getGamepads = () => [{
+  id: "fake", index: 0, connected: true, mapping: "standard", timestamp: performance.now(),
+  axes: window.__pad.axes,
+  buttons: window.__pad.buttons.map((p) => ({pressed: p, touched: p, value: p ? 1 : 0})),
+}];
+"""
+
+
+def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    """Onboard (twin, hovering, cameras at 30 Hz) in a child process + the ground station."""
+    from flyinghand.groundstation.link import VehicleLink
+    from flyinghand.shared.transport import TransportConfig
+    from flyinghand.shared.vehicle import load_vehicle_params
+    from flyinghand.webui.station import GroundStation
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    onboard = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "flyinghand.groundstation.cli",
+            "onboard",
+            "--listen",
+            endpoint,
+            "--start",
+            "hover",
+            "--camera-rate",
+            "30",
+        ],
+        env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
+    )
+    # The onboard loop flies a realtime simulation: on these two shared cores it must not lose
+    # the CPU to the ground station, Playwright's driver and Chromium's software WebGL, which
+    # all start after this and inherit the lower priority (on a real vehicle they are on
+    # another machine).
+    os.nice(5)
+    link = VehicleLink(TransportConfig(connect=(endpoint,)))
+    station = GroundStation(link, load_vehicle_params(), token="test-token-123", port=0)
+    station.start()
+    try:
+        wait_for(lambda: link.state.latest is not None, 60, "vehicle state")
+        yield onboard, link, station
+    finally:
+        station.close()
+        link.close()
+        onboard.terminate()
+        onboard.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    from playwright.sync_api import sync_playwright
+
+    # Chromium renders WebGL in software here; niced, it cannot starve the onboard 100 Hz
+    # loop sharing these two cores (in the field they run on different machines).
+    wrapper = tmp_path_factory.mktemp("chromium") / "chromium"
+    wrapper.write_text(f'#!/bin/sh\nexec nice -n 15 {CHROMIUM} "$@"\n')
+    wrapper.chmod(0o755)
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=str(wrapper), args=ARGS)
+        yield b
+        b.close()
+
+
+def _mode(link) -> Mode:
+    return link.state.latest.mode
+
+
+def _button(page, label: str):
+    return page.get_by_role("button", name=label, exact=True)
+
+
+def test_cockpit_in_the_browser(flight, browser):
+    onboard, link, station = flight
+    ctx = browser.new_context(viewport={"width": 900, "height": 640})
+    ctx.add_init_script(FAKE_PAD)
+    page = ctx.new_page()
+    page.goto(station.url)
+    # The token from the URL gives this browser control.
+    page.get_by_text("you have control").wait_for(timeout=30_000)
+
+    # Both camera feeds update: their <img> sources change.
+    def sources():
+        return page.eval_on_selector_all("img", "els => els.map(e => e.src)")
+
+    first = wait_for(lambda: [s for s in sources() if s.startswith("blob:")], 30, "camera images")
+    assert len(first) >= 2
+    wait_for(lambda: len(set(sources()) - set(first)) >= 2, 10, "new camera frames")
+
+    # Track, then move the target by a (simulated) gizmo drag: the twin follows.
+    _button(page, "Track target").click()
+    try:
+        wait_for(lambda: _mode(link) == Mode.TRACKING, 10, "TRACKING")
+    except AssertionError:
+        s, tel = link.state.latest, link.telemetry.latest
+        print(
+            "DEBUG",
+            s.mode,
+            s.base_pos,
+            tel.overruns,
+            tel.period_ms,
+            tel.tick_ms,
+            [(x.code, x.reason) for x in list(link.statuses) if x.code != "accepted"][:8],
+        )
+        raise
+    start = np.array(link.state.latest.ee_pos)
+    goal = start + np.array([0.25, 0.0, 0.1])
+    page.evaluate(
+        """([p]) => window.__viserMutable.sendMessage({type: "TransformControlsUpdateMessage",
+             name: "/target", wxyz: [1, 0, 0, 0], position: p, owner: ""})""",
+        [goal.tolist()],
+    )
+    wait_for(
+        lambda: np.linalg.norm(np.array(link.state.latest.ee_target_pos) - goal) < 0.02,
+        10,
+        "onboard target at the gizmo",
+    )
+    wait_for(
+        lambda: np.linalg.norm(np.array(link.state.latest.ee_pos) - goal) < 0.05,
+        20,
+        "the EE at the gizmo target",
+    )
+
+    # The fake gamepad moves the target only while the deadman (button 5) is held.
+    before = station.jog.pos.copy()
+    page.evaluate("window.__pad.axes[3] = -1.0")  # right stick up: EE up
+    time.sleep(0.5)
+    assert np.allclose(station.jog.pos, before), "moved without the deadman"
+    page.evaluate("window.__pad.buttons[5] = true")
+    wait_for(lambda: station.jog.pos[2] > before[2] + 0.05, 15, "the pad to raise the target")
+    page.evaluate("window.__pad.buttons[5] = false")
+    time.sleep(0.3)
+    held = station.jog.pos.copy()
+    time.sleep(0.5)
+    assert np.allclose(station.jog.pos, held), "kept drifting after the deadman was released"
+    page.evaluate("window.__pad.axes[3] = 0.0")
+
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "ui_main.png"))
+
+    # A second browser without the token watches: it cannot command, it can e-stop.
+    watcher = browser.new_context(viewport={"width": 640, "height": 480}).new_page()
+    watcher.goto(station.url.split("?")[0])
+    watcher.get_by_text("watch-only (e-stop works)").wait_for(timeout=30_000)
+    _button(watcher, "Hold").evaluate("el => el.click()")
+    watcher.get_by_text("needs control").first.wait_for(timeout=15_000)
+    time.sleep(0.5)
+    # The refused request never reached the vehicle (a HOLD entered on its own after a late
+    # target is the onboard failsafe, not this browser).
+    commanded = [s.reason for s in link.statuses if s.code == "mode_changed"]
+    assert not any(r.startswith("hold from") for r in commanded), commanded
+    assert station.lease.holder is not None and station.lease.holder != max(station.panels)
+    _button(watcher, "E-STOP (Esc)").evaluate("el => el.click()")
+    wait_for(lambda: _mode(link) == Mode.ESTOP, 5, "ESTOP onboard")
+    time.sleep(1.0)
+    assert _mode(link) == Mode.ESTOP, "e-stop did not latch"
+    assert onboard.poll() is None
+    ctx.close()
