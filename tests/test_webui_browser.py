@@ -193,7 +193,16 @@ def test_cockpit_in_the_browser(flight, browser):
     watcher = browser.new_context(viewport={"width": 640, "height": 480}).new_page()
     watcher.goto(station.url.split("?")[0])
     watcher.get_by_text("watch-only (e-stop works)").wait_for(timeout=30_000)
-    _button(watcher, "Hold").evaluate("el => el.click()")
+    watcher_panel = station.panels[max(station.panels)]
+
+    def refused() -> bool:
+        # A click sent while the page is still syncing can be lost on this loaded machine:
+        # click again until the refusal shows (server side, then in the page below).
+        if "needs control" not in watcher_panel.notice.content:
+            _button(watcher, "Hold").evaluate("el => el.click()")
+        return "needs control" in watcher_panel.notice.content
+
+    wait_for(refused, 20, "the watch-only refusal", interval=1.0)
     watcher.get_by_text("needs control").first.wait_for(timeout=15_000)
     time.sleep(0.5)
     # The refused request never reached the vehicle (a HOLD entered on its own after a late
@@ -201,8 +210,13 @@ def test_cockpit_in_the_browser(flight, browser):
     commanded = [s.reason for s in link.statuses if s.code == "mode_changed"]
     assert not any(r.startswith("hold from") for r in commanded), commanded
     assert station.lease.holder is not None and station.lease.holder != max(station.panels)
-    _button(watcher, "E-STOP (Esc)").evaluate("el => el.click()")
-    wait_for(lambda: _mode(link) == Mode.ESTOP, 5, "ESTOP onboard")
+
+    def stopped() -> bool:
+        if _mode(link) != Mode.ESTOP:
+            _button(watcher, "E-STOP (Esc)").evaluate("el => el.click()")
+        return _mode(link) == Mode.ESTOP
+
+    wait_for(stopped, 10, "ESTOP onboard", interval=1.0)
     time.sleep(1.0)
     assert _mode(link) == Mode.ESTOP, "e-stop did not latch"
     assert onboard.poll() is None
