@@ -160,3 +160,37 @@ def test_killing_the_sender_holds_then_lands(onboard):
     assert StatusCode.TARGET_STALE in codes and StatusCode.LINK_LOST in codes
     assert link.state.latest.base_pos[2] < 0.4
     assert isinstance(link.telemetry.latest, msg.Telemetry)
+
+
+def test_killing_the_ground_station_holds_then_lands_and_a_restart_reconnects(onboard):
+    proc, link, endpoint = onboard
+    station = subprocess.Popen(
+        [sys.executable, str(HERE / "ground_station_proc.py"), "--connect", endpoint, "--track"],
+        stdout=subprocess.DEVNULL,
+    )
+    try:
+        _wait(lambda: link.state.latest.mode is Mode.TRACKING, 30, "TRACKING from the station")
+        time.sleep(1.0)
+        station.send_signal(signal.SIGKILL)
+        station.wait(timeout=5)
+        _wait(lambda: link.state.latest.mode is Mode.HOLD, 2.0, "HOLD after the station died")
+        _wait(lambda: link.state.latest.mode is Mode.LAND, 5.0, "LAND after the link timeout")
+    finally:
+        if station.poll() is None:
+            station.kill()
+    # A new ground station finds the same onboard service, which kept running.
+    again = subprocess.Popen(
+        [sys.executable, str(HERE / "ground_station_proc.py"), "--connect", endpoint],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = ""
+        deadline = time.monotonic() + 30
+        while not line.startswith("state") and time.monotonic() < deadline:
+            line = again.stdout.readline()
+        assert line.startswith("state"), "the restarted station received no state"
+        assert proc.poll() is None
+    finally:
+        again.kill()
+        again.wait(timeout=5)
