@@ -83,6 +83,24 @@ def _parser() -> argparse.ArgumentParser:
         choices=["full", "wo_l1", "wo_mpc", "slow_arm"],
         help="subset of controllers (default: all)",
     )
+    lat = bench_sub.add_parser(
+        "latency",
+        help="gizmo -> onboard latency and camera frames into a headless browser",
+        description="Gizmo update in headless Chromium -> target acknowledged by the onboard "
+        "service (twin, realtime) over Zenoh on loopback, and camera frames/s decoded in the "
+        "browser.",
+    )
+    lat.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    lat.add_argument("--commands", type=int, default=1000, help="gizmo updates to time")
+    lat.add_argument("--camera-seconds", type=float, default=10.0, help="frame-rate window (s)")
+    lat.add_argument("--ui-rate", type=float, default=30.0, help="ground station UI rate (Hz)")
+    lat.add_argument(
+        "--controller",
+        choices=["mpc", "baseline"],
+        default="mpc",
+        help="onboard controller (baseline leaves the browser more of a small machine)",
+    )
+    lat.add_argument("--browser-nice", type=int, default=15, help="niceness of the browser (0-19)")
     twin.add_argument(
         "--seconds",
         type=float,
@@ -115,6 +133,10 @@ def main(argv: list[str] | None = None) -> int:
             from flyinghand.onboard.bench.tracking import run_bench_tracking
 
             return run_bench_tracking(args)
+        if args.command == "bench" and args.bench == "latency":
+            from flyinghand.webui.bench import run_bench_latency
+
+            return run_bench_latency(args)
         if args.command == "bench" and args.bench == "mpc":
             from flyinghand.onboard.bench.mpc import run_bench_mpc
 

@@ -14,19 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from flyinghand.shared.messages import Mode
+from flyinghand.webui.browser import CHROMIUM, launch_chromium
 
-CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 pytestmark = pytest.mark.skipif(
     shutil.which(CHROMIUM) is None, reason=f"{CHROMIUM} missing (apt-get install chromium)"
@@ -99,16 +89,11 @@ def flight(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def browser(tmp_path_factory):
+def browser():
     from playwright.sync_api import sync_playwright
 
-    # Chromium renders WebGL in software here; niced, it cannot starve the onboard 100 Hz
-    # loop sharing these two cores (in the field they run on different machines).
-    wrapper = tmp_path_factory.mktemp("chromium") / "chromium"
-    wrapper.write_text(f'#!/bin/sh\nexec nice -n 15 {CHROMIUM} "$@"\n')
-    wrapper.chmod(0o755)
     with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=str(wrapper), args=ARGS)
+        b = launch_chromium(pw)
         yield b
         b.close()
 

@@ -37,6 +37,10 @@ class VehicleScene:
         self.params = params
         self.scene = scene
         scene.set_up_direction("+z")
+        # Shadows cost ~20x in software WebGL (browsers without a GPU, CI) for nothing an
+        # operator needs; the environment map is lighting only, kept off for the same reason.
+        scene.configure_default_lights(True, cast_shadow=False)
+        scene.configure_environment_map(None)
         scene.add_grid("/floor", width=8.0, height=8.0, cell_size=0.5, position=(0, 0, 0))
         lo, hi = (np.array(v, float) for v in workspace)
         corners = np.array(

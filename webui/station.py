@@ -119,6 +119,8 @@ class GroundStation:
         self._lock = threading.Lock()
         self.jog = TargetJog(np.array([0.0, 0.0, 1.3]), np.eye(3))
         self.target_ready = False
+        self.last_gizmo_seq = -1
+        """seq of the target sent for the newest gizmo update (for latency measurements)."""
         self._commands = 0
         self.scene.gizmo.on_update(self._on_gizmo)
         self.server.on_client_connect(self._on_connect)
@@ -248,6 +250,8 @@ class GroundStation:
         with self._lock:
             self.jog.reset(np.array(g.position), quat_to_matrix(np.array(g.wxyz)))
         self.target_ready = True
+        # Send at once rather than on the sender's next 33 ms slot: the operator feels this.
+        self.last_gizmo_seq = self._send_target()
 
     def _follow_vehicle(self, *, force: bool = False) -> None:
         state, age = self._state()
@@ -280,18 +284,20 @@ class GroundStation:
         """Stream the commanded target at the UI rate while a browser holds control."""
         while not self._stop.wait(self.period):
             try:
-                _, age = self._state()
-                if self.lease.holder is None or not self.target_ready or link_lost(age):
-                    continue
-                with self._lock:
-                    pos, R, grip = self.jog.pos.copy(), self.jog.R.copy(), self.jog.gripper
-                self.link.send_target(
-                    tuple(float(v) for v in pos),
-                    tuple(float(v) for v in matrix_to_quat(R)),
-                    grip,
-                )
+                self._send_target()
             except Exception as e:  # a closed session at shutdown; never kill the thread
                 self._log_line(f"send error: {e!r}")
+
+    def _send_target(self) -> int:
+        """Send the commanded target if a browser holds control; returns its seq (-1: none)."""
+        _, age = self._state()
+        if self.lease.holder is None or not self.target_ready or link_lost(age):
+            return -1
+        with self._lock:
+            pos, R, grip = self.jog.pos.copy(), self.jog.R.copy(), self.jog.gripper
+            return self.link.send_target(
+                tuple(float(v) for v in pos), tuple(float(v) for v in matrix_to_quat(R)), grip
+            )
 
     def _tick(self, now: float, dt: float) -> None:
         state, age = self._state()
