@@ -77,3 +77,24 @@ def test_bench_twin_prints_a_table_and_writes_json(tmp_path):
     assert figures["loop_jitter_ms_p99"] >= figures["loop_jitter_ms_p50"] >= 0
     assert figures["physics_steps_per_s"] > 1000
     assert 9.0 < figures["loop_period_ms_p50"] < 11.0
+
+
+def test_bench_latency_prints_a_table_and_writes_json(tmp_path):
+    out = tmp_path / "latency.json"
+    r = _run(
+        "bench",
+        "latency",
+        "--commands",
+        "20",
+        "--camera-seconds",
+        "2",
+        "--json",
+        str(out),
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "| gizmo_to_onboard_ack_ms_p50" in r.stdout
+    figures = json.loads(out.read_text())
+    assert figures["commands"] == 20
+    assert 0 < figures["gizmo_to_onboard_ack_ms_p50"] <= figures["gizmo_to_onboard_ack_ms_p99"]
+    assert figures["camera0_browser_frames_per_s"] > 0
