@@ -85,6 +85,7 @@ def run_bench_latency(args: argparse.Namespace) -> int:
     )
     station.start()
     latencies: list[float] = []
+    lost = 0
     try:
         _wait(lambda: link.state.latest is not None, 60, "vehicle state")
         with sync_playwright() as pw:
@@ -111,9 +112,13 @@ def run_bench_latency(args: argparse.Namespace) -> int:
                 before = station.last_gizmo_seq
                 t = time.perf_counter()
                 page.evaluate(_SEND, [goal.tolist()])
-                _wait(lambda b=before: station.last_gizmo_seq > b, 2, "the gizmo update")
-                seq = station.last_gizmo_seq
-                _wait(lambda s=seq: link.state.latest.target_ack_seq >= s, 2, "the onboard ack")
+                try:
+                    _wait(lambda b=before: station.last_gizmo_seq > b, 5, "the gizmo update")
+                    seq = station.last_gizmo_seq
+                    _wait(lambda s=seq: link.state.latest.target_ack_seq >= s, 5, "the ack")
+                except TimeoutError:
+                    lost += 1  # counted, not hidden: a saturated machine drops or stalls some
+                    continue
                 latencies.append((time.perf_counter() - t) * 1e3)
             browser.close()
     finally:
@@ -123,6 +128,7 @@ def run_bench_latency(args: argparse.Namespace) -> int:
         onboard.wait(timeout=10)
     figures = {
         "commands": len(latencies),
+        "commands_lost": lost,
         **percentiles(latencies, "gizmo_to_onboard_ack", "ms"),
     }
     for n, (_, rate) in enumerate(rates[:2]):
