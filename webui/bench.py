@@ -85,7 +85,7 @@ def run_bench_latency(args: argparse.Namespace) -> int:
     )
     station.start()
     latencies: list[float] = []
-    lost = 0
+    lost = holds = 0
     try:
         _wait(lambda: link.state.latest is not None, 60, "vehicle state")
         with sync_playwright() as pw:
@@ -108,6 +108,14 @@ def run_bench_latency(args: argparse.Namespace) -> int:
                 ((int(k), (f1[k] - f0.get(k, 0)) / cam_window) for k in f1), key=lambda kv: kv[0]
             )
             for i in range(args.commands):
+                if link.state.latest.mode == Mode.HOLD:
+                    # A starved ground station let the target go stale: the onboard failsafe
+                    # held. Resume, as an operator would, and count it.
+                    holds += 1
+                    link.send_mode("track")
+                    _wait(lambda: link.state.latest.mode == Mode.TRACKING, 5, "TRACKING")
+                if lost > max(20, args.commands // 10):
+                    raise RuntimeError(f"{lost} of {i} gizmo updates were never acknowledged")
                 goal = centre + 0.02 * np.array([np.sin(0.1 * i), np.cos(0.1 * i), 0.0])
                 before = station.last_gizmo_seq
                 t = time.perf_counter()
@@ -129,6 +137,7 @@ def run_bench_latency(args: argparse.Namespace) -> int:
     figures = {
         "commands": len(latencies),
         "commands_lost": lost,
+        "failsafe_holds": holds,
         **percentiles(latencies, "gizmo_to_onboard_ack", "ms"),
     }
     for n, (_, rate) in enumerate(rates[:2]):
