@@ -65,5 +65,5 @@ def arm_readiness(
 
 def operator_message(status: msg.Status) -> str:
     """A status from onboard as one line for the operator: what, and why."""
-    verdict = "accepted" if status.accepted else "REJECTED"
-    return f"{verdict} [{status.code}] {status.reason}".strip()
+    verdict = "" if status.accepted else "REJECTED "
+    return f"{verdict}[{status.code}] {status.reason}"

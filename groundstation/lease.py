@@ -11,17 +11,10 @@ from __future__ import annotations
 import hmac
 import secrets
 import threading
-from dataclasses import dataclass
 
 
 class LeaseError(Exception):
     """A client asked for something its role does not allow; the message says why."""
-
-
-@dataclass(frozen=True)
-class LeaseState:
-    holder: int | None
-    """Client id holding control, None when nobody does."""
 
 
 def new_token() -> str:
@@ -35,6 +28,10 @@ class ControlLease:
         self._token = token
         self._holder: int | None = None
         self._lock = threading.Lock()
+
+    @property
+    def token(self) -> str:
+        return self._token
 
     @property
     def holder(self) -> int | None:

@@ -7,7 +7,6 @@ import os
 import shutil
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -49,6 +48,7 @@ def flight(tmp_path_factory):
     from flyinghand.groundstation.link import VehicleLink
     from flyinghand.shared.transport import TransportConfig
     from flyinghand.shared.vehicle import load_vehicle_params
+    from flyinghand.webui.app import onboard_command
     from flyinghand.webui.station import GroundStation
 
     with socket.socket() as s:
@@ -56,18 +56,7 @@ def flight(tmp_path_factory):
         port = s.getsockname()[1]
     endpoint = f"tcp/127.0.0.1:{port}"
     onboard = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "flyinghand.groundstation.cli",
-            "onboard",
-            "--listen",
-            endpoint,
-            "--start",
-            "hover",
-            "--camera-rate",
-            "30",
-        ],
+        onboard_command("--listen", endpoint, "--start", "hover", "--camera-rate", "30"),
         env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
     )
     # The onboard loop flies a realtime simulation: on these two shared cores it must not lose

@@ -54,7 +54,7 @@ def open_station(args: argparse.Namespace, connect: list[str]):
     return link, station
 
 
-def _serve_until_signal(station, extra_alive=lambda: True) -> None:
+def _serve_until_signal(extra_alive=lambda: True) -> None:
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     try:
@@ -68,16 +68,21 @@ def run_ground(args: argparse.Namespace) -> int:
     link, station = open_station(args, args.connect or [DEFAULT_ENDPOINT])
     print(f"ground station: open {station.url}", flush=True)
     try:
-        _serve_until_signal(station)
+        _serve_until_signal()
     finally:
         station.close()
         link.close()
     return 0
 
 
+def onboard_command(*options: str) -> list[str]:
+    """The onboard service as a child process of this Python, with ``options``."""
+    return [sys.executable, "-m", "flyinghand.groundstation.cli", "onboard", *options]
+
+
 def run_sim(args: argparse.Namespace) -> int:
     endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
-    cmd = [sys.executable, "-m", "flyinghand.groundstation.cli", "onboard"]
+    cmd = onboard_command()
     for name in ("clock", "vehicle_id", "params", "seed", "start", "camera_rate", "controller"):
         cmd += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
     for ep in args.listen or [DEFAULT_ENDPOINT]:
@@ -100,7 +105,7 @@ def run_sim(args: argparse.Namespace) -> int:
         link, station = open_station(args, [endpoint])
         print(f"ground station: open {station.url}", flush=True)
         try:
-            _serve_until_signal(station, lambda: onboard.poll() is None)
+            _serve_until_signal(lambda: onboard.poll() is None)
         finally:
             station.close()
             link.close()

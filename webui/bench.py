@@ -15,7 +15,6 @@ import argparse
 import os
 import socket
 import subprocess
-import sys
 import time
 
 import numpy as np
@@ -54,6 +53,7 @@ def run_bench_latency(args: argparse.Namespace) -> int:
     from flyinghand.groundstation.link import VehicleLink
     from flyinghand.shared.transport import TransportConfig
     from flyinghand.shared.vehicle import load_vehicle_params
+    from flyinghand.webui.app import onboard_command
     from flyinghand.webui.browser import launch_chromium
     from flyinghand.webui.station import GroundStation
     from playwright.sync_api import sync_playwright
@@ -62,11 +62,7 @@ def run_bench_latency(args: argparse.Namespace) -> int:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
     onboard = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "flyinghand.groundstation.cli",
-            "onboard",
+        onboard_command(
             "--listen",
             endpoint,
             "--start",
@@ -75,7 +71,7 @@ def run_bench_latency(args: argparse.Namespace) -> int:
             "30",
             "--controller",
             args.controller,
-        ],
+        ),
         stdout=subprocess.DEVNULL,
     )
     os.nice(5)  # everything below yields to the onboard loop (see tests/test_webui_browser.py)

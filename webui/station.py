@@ -21,7 +21,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import viser
-from flyinghand.groundstation.cockpit import HoldConfirm, arm_readiness, link_lost
+from flyinghand.groundstation.cockpit import (
+    HoldConfirm,
+    arm_readiness,
+    link_lost,
+    operator_message,
+)
 from flyinghand.groundstation.lease import ControlLease, LeaseError
 from flyinghand.groundstation.link import Stream, VehicleLink
 from flyinghand.groundstation.teleop import PadState, TargetJog
@@ -121,7 +126,6 @@ class GroundStation:
         self.target_ready = False
         self.last_gizmo_seq = -1
         """seq of the target sent for the newest gizmo update (for latency measurements)."""
-        self._commands = 0
         self.scene.gizmo.on_update(self._on_gizmo)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
@@ -134,7 +138,7 @@ class GroundStation:
     # --- lifecycle -------------------------------------------------------------------------
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}/?token={self.lease._token}"
+        return f"http://{self.host}:{self.port}/?token={self.lease.token}"
 
     def start(self) -> None:
         self._thread.start()
@@ -217,7 +221,6 @@ class GroundStation:
         if request == "track":
             self._follow_vehicle(force=True)
         self.link.send_mode(request)
-        self._commands += 1
 
     def _held(self, panel: ClientPanel, request: msg.ModeRequest) -> None:
         if panel.holds[request].feed(time.monotonic()):
@@ -370,8 +373,7 @@ class GroundStation:
         new = statuses[len(statuses) - min(total - self._status_seen, len(statuses)) :]
         for st in new:
             if not st.accepted or st.code == msg.StatusCode.MODE_CHANGED:
-                verdict = "" if st.accepted else "REJECTED "
-                self._log_line(f"{verdict}[{st.code}] {st.reason}")
+                self._log_line(operator_message(st))
         self._status_seen = total
         self.messages.content = "\n\n".join(self._log[-6:])
 
