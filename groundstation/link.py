@@ -9,9 +9,11 @@ import contextlib
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
+from flyinghand.groundstation.telemetry import LatencyMonitor
 from flyinghand.shared import messages as msg
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.transport import TransportConfig, open_session
@@ -40,6 +42,7 @@ class VehicleLink:
     ) -> None:
         self.keys = keys
         self.source = source
+        self._t0 = time.monotonic()
         self.session = open_session(transport)
         self._lock = threading.Lock()
         self.state = Stream()
@@ -48,6 +51,8 @@ class VehicleLink:
         self.statuses: deque[msg.Status] = deque(maxlen=1024)
         self.status_total = 0
         """Statuses received since start (the deque keeps the newest 1024)."""
+        self.latency = LatencyMonitor()
+        """Command -> onboard acknowledgement, measured as each state arrives."""
         self._seq = 0
         self._target_pub = self.session.declare_publisher(
             keys.ee_target,
@@ -59,16 +64,20 @@ class VehicleLink:
             keys.mode_cmd, congestion_control=zenoh.CongestionControl.BLOCK
         )
         self._subs = [
-            self.session.declare_subscriber(keys.state, self._on(self.state, msg.VehicleState)),
+            self.session.declare_subscriber(
+                keys.state,
+                self._on(
+                    self.state, msg.VehicleState, lambda m: self.latency.on_state(m, self.now())
+                ),
+            ),
             self.session.declare_subscriber(
                 keys.telemetry, self._on(self.telemetry, msg.Telemetry)
             ),
             self.session.declare_subscriber(keys.status, self._on_status),
             self.session.declare_subscriber(keys.cameras, self._on_camera),
         ]
-        self._t0 = time.monotonic()
 
-    def _on(self, stream: Stream, kind: type):
+    def _on(self, stream: Stream, kind: type, then: Callable[[object], object] | None = None):
         def cb(sample: zenoh.Sample) -> None:
             try:
                 m = msg.decode(sample.payload.to_bytes(), kind)
@@ -78,6 +87,8 @@ class VehicleLink:
             stream.latest = m
             stream.count += 1
             stream.arrivals.append(time.monotonic())
+            if then is not None:
+                then(m)
 
         return cb
 

@@ -46,6 +46,9 @@ class CameraImage:
     height: int
     jpeg: bytes
     seq: int
+    capture_unix_s: float = -1.0
+    """Wall-clock capture time (Unix s; -1: unknown): comparable across processes on one host
+    (and across hosts with synced clocks), so the ground can measure capture -> display."""
 
 
 @dataclass(frozen=True)

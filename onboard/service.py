@@ -495,6 +495,7 @@ class OnboardService:
                         height=img.height,
                         jpeg=img.jpeg,
                         capture_stamp=img.stamp,
+                        capture_unix_s=img.capture_unix_s,
                     )
                 )
             )

@@ -116,6 +116,9 @@ class CameraFrame(_Message, frozen=True, kw_only=True):
     jpeg: bytes
     capture_stamp: float
     """When the image was captured (s, onboard clock)."""
+    capture_unix_s: float = -1.0
+    """The same instant on the wall clock (Unix s; -1: unknown), for capture -> display
+    latency on the ground (across hosts this needs synced clocks, e.g. chrony)."""
 
 
 class StatusCode(enum.StrEnum):

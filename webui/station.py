@@ -29,16 +29,21 @@ from flyinghand.groundstation.cockpit import (
 )
 from flyinghand.groundstation.lease import ControlLease, LeaseError
 from flyinghand.groundstation.link import Stream, VehicleLink
+from flyinghand.groundstation.telemetry import PLOTS, TelemetryHistory
 from flyinghand.groundstation.teleop import PadState, TargetJog
 from flyinghand.onboard.safety import SafetyConfig
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix
 from flyinghand.shared.vehicle import VehicleParams
+from flyinghand.webui.frametag import FrameTagError, tag_jpeg
 from flyinghand.webui.scene import VehicleScene
 from viser import _messages as viser_messages
 
 CAMERAS = ("base", "ee")
+PLOT_HZ = 4.0
+"""Plots redraw at this rate: enough to read a trend, cheap for a software-rendered browser."""
+_COLOURS = ("#e8590c", "#1c7ed6", "#2f9e44")
 FOLLOW_MODES = (Mode.DISARMED, Mode.LAND, Mode.ESTOP)
 """In these modes the target follows the vehicle's EE, so tracking starts without a jump."""
 
@@ -117,6 +122,11 @@ class GroundStation:
         }
         self.camera_line = gui.add_markdown("")
         self.messages = gui.add_markdown("")
+        self.history = TelemetryHistory()
+        with gui.add_folder("Telemetry", expand_by_default=False):
+            self.plots = {key: _add_plot(gui, key) for key in PLOTS}
+        self._telemetry_seen = -1
+        self._next_plot = 0.0
         self._frame_seen = dict.fromkeys(CAMERAS, -1)
         self._status_seen = 0
         self._log: list[str] = []
@@ -317,6 +327,7 @@ class GroundStation:
             tel = self.link.telemetry.latest
             if isinstance(tel, msg.Telemetry):
                 self.scene.show_horizon(tel)
+                self._record(now, tel)
             self._show_cameras(now)
         holder = self.lease.holder
         panel = self.panels.get(holder) if holder is not None else None
@@ -349,24 +360,52 @@ class GroundStation:
                 img = self.images[name]
                 # Pass the vehicle's JPEG through (viser 1.1.1 image props): no decode and
                 # re-encode on the ground, 0.2 ms instead of 1.3 ms per 640x480 frame.
+                # The tag lets a script in the page tell which capture it decoded (the latency
+                # benchmark reads it); a frame that is not a JPEG is shown as it came.
+                try:
+                    jpeg = tag_jpeg(frame.jpeg, name, frame.seq, frame.capture_unix_s)
+                except FrameTagError:
+                    jpeg = frame.jpeg
                 img._format = "jpeg"
-                img._data = frame.jpeg
-            parts.append(f"{name}: {stream.rate_hz():.1f} fps, {1e3 * (_age(stream) or 0):.0f} ms")
+                img._data = jpeg
+            if frame.capture_unix_s > 0:  # age since capture, when the camera gives wall time
+                age_ms = 1e3 * (time.time() - frame.capture_unix_s)
+            else:
+                age_ms = 1e3 * (_age(stream) or 0.0)
+            parts.append(f"{name}: {stream.rate_hz():.1f} fps, {age_ms:.0f} ms old")
         self.camera_line.content = " · ".join(parts)
+
+    def _record(self, now: float, tel: msg.Telemetry) -> None:
+        if self.link.telemetry.count != self._telemetry_seen:
+            self._telemetry_seen = self.link.telemetry.count
+            samples = self.link.latency.samples
+            self.history.add(now, tel, samples[-1] if samples else None)
+        if now >= self._next_plot and len(self.history) >= 2:
+            self._next_plot = now + 1.0 / PLOT_HZ
+            for key, plot in self.plots.items():
+                data = self.history.plot_data(key, now)
+                if len(data[0]) >= 2:
+                    plot.data = data
 
     def _show_status(self, state, age, tel) -> None:
         if state is None:
             self.status_line.content = "no vehicle state yet"
             return
-        latency = ""
-        if state.target_ack_stamp >= 0:
-            latency = f" · command→ack {1e3 * (self.link.now() - state.target_ack_stamp):.0f} ms"
-        solve = ""
+        parts = [f"**{state.mode}**", f"state {self.link.state.rate_hz():.0f} Hz"]
+        lat = self.link.latency
+        p50, jitter = lat.percentile(50), lat.jitter_ms()
+        if p50 is not None and jitter is not None:
+            parts.append(f"command→ack {p50:.0f} ms (jitter {jitter:.0f} ms)")
         if isinstance(tel, msg.Telemetry):
-            solve = f" · EE error {100 * tel.ee_error_m:.1f} cm · solve {tel.solve_ms:.1f} ms"
-        self.status_line.content = (
-            f"**{state.mode}** · state {self.link.state.rate_hz():.0f} Hz{latency}{solve}"
-        )
+            parts.append(f"EE error {100 * tel.ee_error_m:.1f} cm")
+            parts.append(f"{tel.controller} solve {tel.solve_ms:.1f} ms")
+        rates = [
+            f"{name} {stream.rate_hz():.0f} fps"
+            for name, stream in sorted(self.link.cameras.items())
+        ]
+        if rates:
+            parts.append("cameras " + ", ".join(rates))
+        self.status_line.content = " · ".join(parts)
 
     def _show_messages(self) -> None:
         total, statuses = self.link.status_total, list(self.link.statuses)
@@ -380,6 +419,22 @@ class GroundStation:
     def _log_line(self, line: str) -> None:
         self._log.append(f"`{time.strftime('%H:%M:%S')}` {line}")
         del self._log[:-50]
+
+
+def _add_plot(gui: viser.GuiApi, key: str) -> viser.GuiUplotHandle:
+    spec = PLOTS[key]
+    zeros = np.zeros(2)
+    series = [{"label": "t (s)"}] + [
+        {"label": f"{name} ({spec.unit})", "stroke": _COLOURS[i % len(_COLOURS)], "width": 1.5}
+        for i, name in enumerate(spec.series)
+    ]
+    return gui.add_uplot(
+        (np.array([-1.0, 0.0]), *(zeros for _ in spec.series)),
+        tuple(series),  # type: ignore[arg-type]
+        title=spec.title,
+        scales={"x": {"time": False}},
+        height=130,
+    )
 
 
 def _age(stream: Stream) -> float | None:

@@ -130,6 +130,8 @@ class CameraRig:
         self._seq = 0
         self._latest: dict[str, CameraImage] = {}
         self._busy = False
+        self._capture_unix = -1.0
+        """Wall-clock time of the capture in flight (one at a time)."""
         self.render_ms: list[float] = []
         self._inline: _Renderer | None = None
         self._proc: mp.process.BaseProcess | None = None
@@ -160,7 +162,7 @@ class CameraRig:
             self._seq += 1
             self.render_ms.append(f.render_ms)
             self._latest[f.camera] = CameraImage(
-                f.camera, f.stamp, f.width, f.height, f.jpeg, self._seq
+                f.camera, f.stamp, f.width, f.height, f.jpeg, self._seq, self._capture_unix
             )
 
     def _collect(self) -> None:
@@ -180,6 +182,7 @@ class CameraRig:
     def capture(self, qpos: Array, stamp: float) -> bool:
         """Request frames of all cameras at this state. False if still busy with the last one."""
         if self._inline is not None:
+            self._capture_unix = time.time()
             self._store(self._inline.render(np.array(qpos), stamp))
             return True
         self._collect()
@@ -188,6 +191,7 @@ class CameraRig:
         if self._proc is None or not self._proc.is_alive():
             raise CameraError("camera process is not running")
         assert self._conn is not None
+        self._capture_unix = time.time()
         self._conn.send((np.array(qpos), stamp))
         self._busy = True
         return True

@@ -1,0 +1,103 @@
+"""What the operator's plots and status line show: link latency and a rolling telemetry history.
+
+Link latency is measured on the ground's own clock, so the two machines need no clock sync:
+each target carries its send time, the onboard state echoes the stamp of the newest target it
+accepted, and the ground takes arrival minus that stamp — command -> onboard acceptance -> state
+back, once per acknowledged target. Jitter is the mean absolute change between consecutive
+latencies (the RFC 3550 interarrival-jitter idea without its smoothing), in the same units.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from flyinghand.shared import messages as msg
+
+
+class LatencyMonitor:
+    """Command -> acknowledgement latency (ms) over the newest ``window`` acknowledged targets."""
+
+    def __init__(self, window: int = 256) -> None:
+        self.samples: deque[float] = deque(maxlen=window)
+        self.total = 0
+        self._last_seq = -1
+
+    def on_state(self, state: msg.VehicleState, arrival_s: float) -> float | None:
+        """Record the latency this state acknowledges (once per target); returns it in ms."""
+        seq, stamp = state.target_ack_seq, state.target_ack_stamp
+        if seq <= self._last_seq or seq < 0 or not (0.0 <= stamp <= arrival_s):
+            # Seen already, none yet, or a stamp that is not ours (another ground station's
+            # clock, or a restarted link): nothing to measure.
+            return None
+        self._last_seq = seq
+        latency_ms = 1e3 * (arrival_s - stamp)
+        self.samples.append(latency_ms)
+        self.total += 1
+        return latency_ms
+
+    def reset(self) -> None:
+        """Forget the sequence (the link was reopened: seqs start again)."""
+        self._last_seq = -1
+
+    def percentile(self, q: float) -> float | None:
+        return float(np.percentile(self.samples, q)) if self.samples else None
+
+    def jitter_ms(self) -> float | None:
+        if len(self.samples) < 2:
+            return None
+        return float(np.mean(np.abs(np.diff(np.asarray(self.samples)))))
+
+
+@dataclass(frozen=True)
+class PlotSpec:
+    title: str
+    unit: str
+    series: tuple[str, ...]
+
+
+PLOTS: dict[str, PlotSpec] = {
+    "ee_error": PlotSpec("EE tracking error", "cm", ("error",)),
+    "solve": PlotSpec("MPC solve time", "ms", ("solve",)),
+    "l1_force": PlotSpec("L1 force estimate", "N", ("x", "y", "z")),
+    "l1_torque": PlotSpec("L1 torque estimate", "N m", ("x", "y", "z")),
+    "latency": PlotSpec("Link latency (command -> ack)", "ms", ("latency",)),
+}
+
+
+class TelemetryHistory:
+    """The last ``window_s`` seconds of each plotted quantity, sampled as telemetry arrives."""
+
+    def __init__(self, window_s: float = 20.0, max_points: int = 2048) -> None:
+        self.window_s = window_s
+        self._t: deque[float] = deque(maxlen=max_points)
+        self._rows: deque[tuple[float, ...]] = deque(maxlen=max_points)
+        self._columns = [(key, s) for key, spec in PLOTS.items() for s in spec.series]
+
+    def add(self, t: float, tel: msg.Telemetry, latency_ms: float | None) -> None:
+        row = (
+            100.0 * tel.ee_error_m,
+            tel.solve_ms,
+            *tel.l1_wrench[:3],
+            *tel.l1_wrench[3:],
+            np.nan if latency_ms is None else latency_ms,
+        )
+        assert len(row) == len(self._columns)
+        self._t.append(t)
+        self._rows.append(tuple(float(v) if np.isfinite(v) else np.nan for v in row))
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def plot_data(self, key: str, now: float) -> tuple[np.ndarray, ...]:
+        """(seconds relative to ``now``, one array per series) over the window."""
+        cols = [i for i, (k, _) in enumerate(self._columns) if k == key]
+        if not cols:
+            raise KeyError(f"no plot named {key!r} (have: {', '.join(PLOTS)})")
+        t = np.asarray(self._t, float)
+        rows = np.asarray(self._rows, float).reshape(len(t), len(self._columns))[:, cols]
+        # Rows without this quantity (no latency sample yet) are left out rather than sent as
+        # NaN, which breaks the plot's auto-scaling.
+        keep = (t >= now - self.window_s) & np.isfinite(rows).all(axis=1)
+        return (t[keep] - now, *rows[keep].T)

@@ -1,0 +1,95 @@
+"""Link latency, the telemetry history behind the plots, and the camera frame tag."""
+
+import cv2
+import numpy as np
+import pytest
+from flyinghand.groundstation.telemetry import PLOTS, LatencyMonitor, TelemetryHistory
+from flyinghand.shared import messages as msg
+from flyinghand.shared.messages import Mode
+from flyinghand.webui.frametag import FrameTagError, read_tag, tag_jpeg
+
+
+def state(ack_seq: int, ack_stamp: float) -> msg.VehicleState:
+    z3, q = (0.0, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0)
+    return msg.VehicleState(
+        mode=Mode.TRACKING,
+        base_pos=z3,
+        base_quat=q,
+        base_vel=(0.0,) * 6,
+        theta=(0.0,) * 4,
+        ee_pos=z3,
+        ee_quat=q,
+        gripper=0.0,
+        ee_target_pos=z3,
+        ee_target_quat=q,
+        target_ack_seq=ack_seq,
+        target_ack_stamp=ack_stamp,
+    )
+
+
+def telemetry(err_m: float, solve_ms: float, l1=(0.0,) * 6) -> msg.Telemetry:
+    return msg.Telemetry(
+        controller="mpc",
+        mode=Mode.TRACKING,
+        tick_ms=1.0,
+        period_ms=10.0,
+        overruns=0,
+        ee_error_m=err_m,
+        wrench_cmd=(0.0,) * 6,
+        rotor_thrusts=(0.0,) * 6,
+        saturated=False,
+        theta_cmd=(0.0,) * 4,
+        l1_wrench=l1,
+        solve_ms=solve_ms,
+    )
+
+
+def test_latency_counts_each_acknowledged_target_once():
+    lat = LatencyMonitor()
+    assert lat.on_state(state(-1, -1.0), 1.0) is None  # nothing acknowledged yet
+    assert lat.on_state(state(3, 1.000), 1.012) == pytest.approx(12.0)
+    assert lat.on_state(state(3, 1.000), 1.022) is None  # same ack in the next state message
+    assert lat.on_state(state(4, 1.020), 1.028) == pytest.approx(8.0)
+    assert lat.on_state(state(5, 1.040), 1.060) == pytest.approx(20.0)
+    assert lat.percentile(50) == pytest.approx(12.0)
+    assert lat.jitter_ms() == pytest.approx((4.0 + 12.0) / 2)  # mean |change| of 12, 8, 20
+    assert lat.total == 3
+    # A stamp from another clock (in the future of ours) is not a latency.
+    assert lat.on_state(state(6, 5.0), 1.1) is None
+    lat.reset()
+    assert lat.on_state(state(1, 2.0), 2.005) == pytest.approx(5.0)
+
+
+def test_history_keeps_the_window_and_splits_series():
+    h = TelemetryHistory(window_s=2.0)
+    for i in range(30):  # 3 s at 10 Hz
+        h.add(0.1 * i, telemetry(0.01 * i, 2.0, l1=(1.0, 2.0, 3.0, 0.1, 0.2, 0.3)), None)
+    t, err = h.plot_data("ee_error", now=2.9)
+    assert t[0] == pytest.approx(-2.0) and t[-1] == pytest.approx(0.0)
+    assert err[-1] == pytest.approx(29.0)  # cm
+    t, fx, fy, fz = h.plot_data("l1_force", now=2.9)
+    assert (fx[-1], fy[-1], fz[-1]) == (1.0, 2.0, 3.0)
+    t, *_ = h.plot_data("latency", now=2.9)
+    assert len(t) == 0  # no latency sample yet: no points rather than NaN
+    h.add(3.0, telemetry(0.0, float("nan")), 15.0)
+    t, lat = h.plot_data("latency", now=3.0)
+    assert list(lat) == [15.0]
+    _, solve = h.plot_data("solve", now=3.0)
+    assert np.all(np.isfinite(solve))  # a NaN solve time is dropped, not plotted
+    assert set(PLOTS) == {"ee_error", "solve", "l1_force", "l1_torque", "latency"}
+    with pytest.raises(KeyError, match="no plot named 'speed'"):
+        h.plot_data("speed", now=3.0)
+
+
+def test_frame_tag_round_trip_leaves_the_picture_unchanged():
+    img = np.full((48, 64, 3), 120, np.uint8)
+    img[10:20, 10:30] = (0, 200, 40)
+    jpeg = cv2.imencode(".jpg", img)[1].tobytes()
+    tagged = tag_jpeg(jpeg, "ee", 42, 1765650000.123456)
+    assert read_tag(tagged) == ("ee", 42, pytest.approx(1765650000.123456))
+    decoded = cv2.imdecode(np.frombuffer(tagged, np.uint8), cv2.IMREAD_COLOR)
+    assert np.array_equal(decoded, cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
+    with pytest.raises(FrameTagError, match="not a JPEG"):
+        tag_jpeg(b"\x89PNG....", "base", 1, 0.0)
+    with pytest.raises(FrameTagError, match="no comment segment"):
+        read_tag(jpeg)
