@@ -85,10 +85,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     lat = bench_sub.add_parser(
         "latency",
-        help="gizmo -> onboard latency and camera frames into a headless browser",
-        description="Gizmo update in headless Chromium -> target acknowledged by the onboard "
-        "service (twin, realtime) over Zenoh on loopback, and camera frames/s decoded in the "
-        "browser.",
+        help="gizmo -> onboard latency and camera capture -> browser latency",
+        description="Gizmo update in headless Chromium (or a bare websocket client) -> target "
+        "acknowledged by the onboard service (twin, realtime) over Zenoh on loopback, and camera "
+        "capture -> decoded in the browser with delivered frames/s (2 cameras, 640x480, 30 Hz).",
     )
     lat.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     lat.add_argument("--commands", type=int, default=1000, help="gizmo updates to time")
@@ -101,6 +101,19 @@ def _parser() -> argparse.ArgumentParser:
         help="onboard controller (baseline leaves the browser more of a small machine)",
     )
     lat.add_argument("--browser-nice", type=int, default=15, help="niceness of the browser (0-19)")
+    lat.add_argument(
+        "--dpr",
+        type=float,
+        default=None,
+        help="render the browser's 3D view at this pixel ratio (viser's fixedDpr URL option)",
+    )
+    lat.add_argument(
+        "--client",
+        choices=["browser", "ws"],
+        default="browser",
+        help="headless Chromium (gizmo + cameras), or a bare websocket client speaking viser's "
+        "protocol (gizmo only; no page to render)",
+    )
     twin.add_argument(
         "--seconds",
         type=float,

@@ -21,6 +21,8 @@ class LatencyMonitor:
 
     def __init__(self, window: int = 256) -> None:
         self.samples: deque[float] = deque(maxlen=window)
+        self.acks: deque[tuple[int, float]] = deque(maxlen=window)
+        """(seq, arrival s) of each newly acknowledged target, oldest first."""
         self.total = 0
         self._last_seq = -1
 
@@ -33,9 +35,17 @@ class LatencyMonitor:
             return None
         self._last_seq = seq
         latency_ms = 1e3 * (arrival_s - stamp)
+        self.acks.append((seq, arrival_s))
         self.samples.append(latency_ms)
         self.total += 1
         return latency_ms
+
+    def first_ack_at_or_after(self, seq: int) -> float | None:
+        """Arrival time of the first state acknowledging ``seq`` or a newer target."""
+        for s, arrival in list(self.acks):
+            if s >= seq:
+                return arrival
+        return None
 
     def reset(self) -> None:
         """Forget the sequence (the link was reopened: seqs start again)."""

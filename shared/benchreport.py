@@ -9,13 +9,14 @@ from pathlib import Path
 import numpy as np
 
 
-def percentiles(values: list[float] | np.ndarray, prefix: str, unit: str) -> dict[str, float]:
+def percentiles(
+    values: list[float] | np.ndarray, prefix: str, unit: str, qs: tuple[int, ...] = (50, 99)
+) -> dict[str, float]:
     v = np.asarray(values, dtype=float)
     if v.size == 0:
         raise ValueError(f"no samples for {prefix}")
     return {
-        f"{prefix}_{unit}_p50": float(np.percentile(v, 50)),
-        f"{prefix}_{unit}_p99": float(np.percentile(v, 99)),
+        **{f"{prefix}_{unit}_p{q}": float(np.percentile(v, q)) for q in qs},
         f"{prefix}_{unit}_max": float(v.max()),
     }
 

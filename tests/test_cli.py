@@ -98,4 +98,19 @@ def test_bench_latency_prints_a_table_and_writes_json(tmp_path):
     assert figures["commands"] + figures["commands_lost"] == 20
     assert figures["commands"] >= 15
     assert 0 < figures["gizmo_to_onboard_ack_ms_p50"] <= figures["gizmo_to_onboard_ack_ms_p99"]
-    assert figures["camera0_browser_frames_per_s"] > 0
+    assert 0 < figures["station_to_ack_ms_p50"] <= figures["gizmo_to_onboard_ack_ms_max"]
+    for cam in ("base", "ee"):
+        assert 0 < figures[f"{cam}_browser_frames_per_s"] <= figures[f"{cam}_station_frames_per_s"]
+        assert 0 < figures[f"{cam}_capture_to_decoded_ms_p50"] <= 10_000
+
+
+def test_bench_latency_ws_client(tmp_path):
+    out = tmp_path / "latency_ws.json"
+    r = _run("bench", "latency", "--client", "ws", "--commands", "30", "--json", str(out))
+    assert r.returncode == 0, r.stderr[-3000:]
+    figures = json.loads(out.read_text())
+    assert figures["commands"] + figures["commands_lost"] == 30
+    assert figures["commands"] >= 25
+    # Without a page to render, the ground-station path is quick even on two busy cores.
+    assert 0 < figures["gizmo_to_onboard_ack_ms_p50"] < 100
+    assert not any(k.startswith("base_") for k in figures)  # no cameras without a browser

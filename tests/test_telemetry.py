@@ -3,6 +3,7 @@
 import cv2
 import numpy as np
 import pytest
+from flyinghand.groundstation.framegate import FrameGate, parse_shown
 from flyinghand.groundstation.telemetry import PLOTS, LatencyMonitor, TelemetryHistory
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
@@ -54,6 +55,9 @@ def test_latency_counts_each_acknowledged_target_once():
     assert lat.percentile(50) == pytest.approx(12.0)
     assert lat.jitter_ms() == pytest.approx((4.0 + 12.0) / 2)  # mean |change| of 12, 8, 20
     assert lat.total == 3
+    assert lat.first_ack_at_or_after(4) == pytest.approx(1.028)
+    assert lat.first_ack_at_or_after(2) == pytest.approx(1.012)  # 2 was superseded by 3
+    assert lat.first_ack_at_or_after(9) is None
     # A stamp from another clock (in the future of ours) is not a latency.
     assert lat.on_state(state(6, 5.0), 1.1) is None
     lat.reset()
@@ -93,3 +97,31 @@ def test_frame_tag_round_trip_leaves_the_picture_unchanged():
         tag_jpeg(b"\x89PNG....", "base", 1, 0.0)
     with pytest.raises(FrameTagError, match="no comment segment"):
         read_tag(jpeg)
+
+
+def test_frame_gate_sends_the_newest_frame_once_the_last_was_shown():
+    gate = FrameGate(ack_timeout_s=0.5)
+    assert gate.offer(10, now=0.0)
+    assert not gate.offer(10, now=0.01)  # the same frame never goes twice
+    assert not gate.offer(12, now=0.03)  # 10 still in flight: 12 waits (and is superseded)
+    assert not gate.offer(14, now=0.06)
+    gate.on_shown(10, latency_ms=45.0, now=0.08)
+    assert gate.offer(16, now=0.09)  # the newest frame when the browser is ready, not 12
+    assert gate.sent == 2
+    # A lost report: after the timeout the newest frame goes anyway.
+    assert not gate.offer(18, now=0.5)
+    assert gate.offer(20, now=0.6)
+    gate.on_shown(16, latency_ms=60.0, now=0.65)  # a late report of an older frame
+    assert gate.in_flight == 20  # does not release the newer one
+    gate.on_shown(20, latency_ms=float("nan"), now=0.7)
+    assert gate.in_flight is None
+    assert gate.latency_p50_ms() == pytest.approx(52.5)  # NaN latency not kept
+    assert gate.shown_rate_hz(now=0.7) == pytest.approx(2 / 0.62)
+    assert gate.offer(3, now=0.8)  # a restarted camera counts from 0 again: still sent
+
+
+def test_frame_report_parsing():
+    assert parse_shown("ee:42:31.5") == ("ee", 42, 31.5)
+    for bad in ("ee:42", "ee:x:1.0", "", "a:b:c:d"):
+        with pytest.raises(ValueError):
+            parse_shown(bad)

@@ -112,6 +112,27 @@ def test_cockpit_in_the_browser(flight, browser):
     assert len(first) >= 2
     wait_for(lambda: len(set(sources()) - set(first)) >= 2, 10, "new camera frames")
 
+    # The page reports each frame it decoded (by the frame's JPEG tag), the station paces this
+    # browser's frames by those reports, and shows rate and capture -> shown age per browser.
+    def decoded():
+        f = page.evaluate("() => window.__fhFrames")
+        return f if {r[0] for r in f} >= {"base", "ee"} else None
+
+    frames = wait_for(decoded, 15, "decoded frames of both cameras")
+    assert all(0 < r[3] - r[2] < 10_000 for r in frames)  # capture -> decoded, ms
+    panel = next(
+        p for p in station.panels.values() if station.lease.is_controller(p.client.client_id)
+    )
+    wait_for(lambda: all(g.shown > 0 for g in panel.gates.values()), 10, "frames acknowledged")
+    assert all(g.latency_p50_ms() is not None for g in panel.gates.values())
+    page.get_by_text("ms capture→shown").first.wait_for(timeout=10_000)
+    # Status line: link latency and jitter from command -> ack; telemetry plots on demand.
+    page.get_by_text("command→ack").first.wait_for(timeout=10_000)
+    page.get_by_text("Telemetry", exact=True).click()
+    for title in ("EE tracking error", "MPC solve time", "L1 force estimate", "Link latency"):
+        page.get_by_text(title).first.wait_for(timeout=10_000)
+    page.get_by_text("Telemetry", exact=True).click()  # folded again for the screenshot
+
     # Track, then move the target by a (simulated) gizmo drag: the twin follows.
     _button(page, "Track target").click()
     try:

@@ -1,43 +1,46 @@
-"""``flyinghand bench latency``: gizmo update in the browser -> target accepted onboard, and
-camera frames delivered into the browser, on loopback.
+"""``flyinghand bench latency``: gizmo update -> target accepted onboard, and camera capture ->
+frame decoded in the browser, on loopback.
 
-The onboard service (twin, realtime, cameras at 30 Hz) runs as its own process, the ground
-station in this one, the operator's browser is headless Chromium. Latency is measured from the
-moment the test hands the gizmo message to the page until this process sees the onboard
-state acknowledge that target (``target_ack_seq``): one browser->station hop, one Zenoh hop,
-the onboard tick that accepts it (<= 10 ms), and the state message back — an upper bound on
-gizmo -> onboard-applied.
+The onboard service (twin, realtime, both cameras 640x480 at 30 Hz) runs as its own process,
+the ground station in this one, the operator's client is headless Chromium (``--client
+browser``) or a bare websocket client speaking viser's protocol (``--client ws``: the same
+messages with no page to render, which isolates the ground-station path from a software-WebGL
+browser competing for the CPU).
+
+Gizmo latency runs from the wall-clock instant the client hands the gizmo message to its
+websocket (stamped inside the page) until the ground station receives the first onboard state
+that acknowledges that target (``target_ack_seq``): client -> station, station -> Zenoh ->
+onboard tick that accepts it (<= 10 ms), and the state message back — an upper bound on gizmo ->
+onboard-applied. ``station_to_ack`` is the second part alone (the ground's command -> ack).
+
+Camera latency runs from the twin's capture (wall clock, taken when the renderer is handed the
+state) until the browser has decoded the frame (``img.decode()`` of the displayed image, as the
+station's page script reports it; the frame is identified by the tag the station writes into
+the JPEG's comment segment). The station sends each browser a frame only when it has shown the
+previous one (``FrameGate``), so a slow browser gets fewer, fresh frames rather than a queue.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import socket
 import subprocess
+import threading
 import time
+from collections.abc import Callable, Iterator
 
+import msgspec
 import numpy as np
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.messages import Mode
+from flyinghand.webui.station import CAMERAS
 
-_SEND = """([p]) => window.__viserMutable.sendMessage({type: "TransformControlsUpdateMessage",
-  name: "/target", wxyz: [1, 0, 0, 0], position: p, owner: ""})"""
-
-# Counts frames the browser actually decoded: each camera <img> gets a new blob src per frame.
-_COUNT_FRAMES = """() => {
-  window.__fhFrames = {};
-  const seen = new WeakMap();
-  setInterval(() => {
-    document.querySelectorAll("img").forEach((img, i) => {
-      if (!img.src.startsWith("blob:") || !img.complete || img.naturalWidth < 640) return;
-      if (seen.get(img) !== img.src) {
-        seen.set(img, img.src);
-        window.__fhFrames[i] = (window.__fhFrames[i] || 0) + 1;
-      }
-    });
-  }, 2);
-}"""
+_SEND = """([p]) => { const t = performance.timeOrigin + performance.now();
+  window.__viserMutable.sendMessage({type: "TransformControlsUpdateMessage",
+    name: "/target", wxyz: [1, 0, 0, 0], position: p, owner: ""});
+  return t; }"""
 
 
 def _wait(predicate, timeout: float, what: str) -> None:
@@ -49,30 +52,21 @@ def _wait(predicate, timeout: float, what: str) -> None:
     raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
 
 
-def run_bench_latency(args: argparse.Namespace) -> int:
+@contextlib.contextmanager
+def _sim_session(args: argparse.Namespace) -> Iterator[tuple]:
+    """Onboard service as a child process, link and ground station in this one."""
     from flyinghand.groundstation.link import VehicleLink
     from flyinghand.shared.transport import TransportConfig
     from flyinghand.shared.vehicle import load_vehicle_params
     from flyinghand.webui.app import onboard_command
-    from flyinghand.webui.browser import launch_chromium
     from flyinghand.webui.station import GroundStation
-    from playwright.sync_api import sync_playwright
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    opts = ("--listen", endpoint, "--start", "hover", "--camera-rate", "30")
     onboard = subprocess.Popen(
-        onboard_command(
-            "--listen",
-            endpoint,
-            "--start",
-            "hover",
-            "--camera-rate",
-            "30",
-            "--controller",
-            args.controller,
-        ),
-        stdout=subprocess.DEVNULL,
+        onboard_command(*opts, "--controller", args.controller), stdout=subprocess.DEVNULL
     )
     os.nice(5)  # everything below yields to the onboard loop (see tests/test_webui_browser.py)
     link = VehicleLink(TransportConfig(connect=(endpoint,)))
@@ -80,63 +74,151 @@ def run_bench_latency(args: argparse.Namespace) -> int:
         link, load_vehicle_params(), token="bench-token-123", port=0, rate_hz=args.ui_rate
     )
     station.start()
-    latencies: list[float] = []
-    lost = holds = 0
     try:
         _wait(lambda: link.state.latest is not None, 60, "vehicle state")
-        with sync_playwright() as pw:
-            browser = launch_chromium(pw, nice=args.browser_nice)
-            page = browser.new_page(viewport={"width": 480, "height": 360})
-            page.goto(station.url)
-            page.get_by_text("you have control").wait_for(timeout=30_000)
-            page.get_by_role("button", name="Track target", exact=True).click()
-            _wait(lambda: link.state.latest.mode == Mode.TRACKING, 10, "TRACKING")
-            centre = np.array(link.state.latest.ee_pos)
-            # Camera delivery into the browser over a fixed window.
-            page.evaluate(_COUNT_FRAMES)
-            time.sleep(1.0)
-            f0 = page.evaluate("() => ({...window.__fhFrames})")
-            t0 = time.monotonic()
-            time.sleep(args.camera_seconds)
-            f1 = page.evaluate("() => ({...window.__fhFrames})")
-            cam_window = time.monotonic() - t0
-            rates = sorted(
-                ((int(k), (f1[k] - f0.get(k, 0)) / cam_window) for k in f1), key=lambda kv: kv[0]
-            )
-            for i in range(args.commands):
-                if link.state.latest.mode == Mode.HOLD:
-                    # A starved ground station let the target go stale: the onboard failsafe
-                    # held. Resume, as an operator would, and count it.
-                    holds += 1
-                    link.send_mode("track")
-                    _wait(lambda: link.state.latest.mode == Mode.TRACKING, 5, "TRACKING")
-                if lost > max(20, args.commands // 10):
-                    raise RuntimeError(f"{lost} of {i} gizmo updates were never acknowledged")
-                goal = centre + 0.02 * np.array([np.sin(0.1 * i), np.cos(0.1 * i), 0.0])
-                before = station.last_gizmo_seq
-                t = time.perf_counter()
-                page.evaluate(_SEND, [goal.tolist()])
-                try:
-                    _wait(lambda b=before: station.last_gizmo_seq > b, 5, "the gizmo update")
-                    seq = station.last_gizmo_seq
-                    _wait(lambda s=seq: link.state.latest.target_ack_seq >= s, 5, "the ack")
-                except TimeoutError:
-                    lost += 1  # counted, not hidden: a saturated machine drops or stalls some
-                    continue
-                latencies.append((time.perf_counter() - t) * 1e3)
-            browser.close()
+        yield link, station
     finally:
         station.close()
         link.close()
         onboard.terminate()
         onboard.wait(timeout=10)
-    figures = {
+
+
+def _track(link, station) -> None:
+    station.start_tracking()
+    _wait(lambda: link.state.latest.mode == Mode.TRACKING, 10, "TRACKING")
+
+
+def _gizmo_latency(
+    link, station, send: Callable[[list[float]], float], commands: int
+) -> dict[str, float]:
+    """Time ``commands`` gizmo updates; ``send`` returns its wall-clock send time (ms)."""
+    centre = np.array(link.state.latest.ee_pos)
+    latencies: list[float] = []
+    lost = holds = 0
+    link.latency.samples.clear()
+    for i in range(commands):
+        if link.state.latest.mode == Mode.HOLD:
+            # A starved ground station let the target go stale: the onboard failsafe held.
+            # Resume, as an operator would, and count it.
+            holds += 1
+            _track(link, station)
+        if lost > max(20, commands // 10):
+            raise RuntimeError(f"{lost} of {i} gizmo updates were never acknowledged")
+        goal = centre + 0.02 * np.array([np.sin(0.1 * i), np.cos(0.1 * i), 0.0])
+        before = station.last_gizmo_seq
+        sent_ms = send(goal.tolist())
+        try:
+            _wait(lambda b=before: station.last_gizmo_seq > b, 5, "the gizmo update")
+            seq = station.last_gizmo_seq
+            _wait(lambda s=seq: link.latency.first_ack_at_or_after(s) is not None, 5, "the ack")
+        except TimeoutError:
+            lost += 1  # counted, not hidden: a saturated machine drops or stalls some
+            continue
+        arrival = link.latency.first_ack_at_or_after(seq)
+        unix_offset = time.time() - link.now()  # the link's clock -> wall clock, now
+        latencies.append(1e3 * (arrival + unix_offset) - sent_ms)
+    return {
         "commands": len(latencies),
         "commands_lost": lost,
         "failsafe_holds": holds,
         **percentiles(latencies, "gizmo_to_onboard_ack", "ms"),
+        **percentiles(list(link.latency.samples), "station_to_ack", "ms"),
     }
-    for n, (_, rate) in enumerate(rates[:2]):
-        figures[f"camera{n}_browser_frames_per_s"] = rate
-    report("latency", figures, args.json)
+
+
+def _camera_figures(page, link, seconds: float) -> dict[str, float]:
+    """Frames the page decoded (the station's page script records each, with its tag) over
+    ``seconds``, against the frames that reached the ground station meanwhile."""
+    n0 = page.evaluate("() => window.__fhFrames.length")
+    arrived0 = {cam: link.cameras[cam].count for cam in CAMERAS}
+    t0 = time.monotonic()
+    time.sleep(seconds)
+    records = page.evaluate(f"() => window.__fhFrames.slice({n0})")
+    window = time.monotonic() - t0
+    figures: dict[str, float] = {}
+    for cam in CAMERAS:
+        rows = [r for r in records if r[0] == cam]
+        if len(rows) < 2:
+            raise RuntimeError(f"the browser decoded {len(rows)} frames of camera {cam!r}")
+        latency = [r[3] - r[2] for r in rows]
+        figures[f"{cam}_station_frames_per_s"] = (link.cameras[cam].count - arrived0[cam]) / window
+        figures[f"{cam}_browser_frames_per_s"] = len(rows) / window
+        figures.update(percentiles(latency, f"{cam}_capture_to_decoded", "ms", (50, 95)))
+    return figures
+
+
+def _browser_run(args, link, station) -> dict[str, float]:
+    from flyinghand.webui.browser import launch_chromium
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = launch_chromium(pw, nice=args.browser_nice)
+        try:
+            page = browser.new_page(viewport={"width": 960, "height": 720})
+            page.goto(station.url + (f"&fixedDpr={args.dpr}" if args.dpr else ""))
+            page.get_by_text("you have control").wait_for(timeout=30_000)
+            _track(link, station)
+            figures = _camera_figures(page, link, args.camera_seconds)
+            figures.update(
+                _gizmo_latency(link, station, lambda p: page.evaluate(_SEND, [p]), args.commands)
+            )
+        finally:
+            browser.close()
+    return figures
+
+
+def _ws_run(args, link, station) -> dict[str, float]:
+    """The browser's messages over a bare websocket: no page, no rendering."""
+    import viser
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    before = set(station.panels)
+    ws = connect(
+        f"ws://{station.host}:{station.port}", subprotocols=[f"viser-v{viser.__version__}"]
+    )
+
+    def drain() -> None:  # the server's scene and GUI updates: read and dropped
+        with contextlib.suppress(ConnectionClosed, OSError):
+            while True:
+                ws.recv()
+
+    threading.Thread(target=drain, daemon=True).start()
+    # viser counts a client as connected once it reports its viewer camera, as a page does.
+    camera = {"wxyz": [1.0, 0.0, 0.0, 0.0], "position": [3.0, 3.0, 2.0], "fov": 1.0}
+    camera |= {"near": 0.01, "far": 100.0, "image_height": 480, "image_width": 640}
+    camera |= {"look_at": [0.0, 0.0, 1.0], "up_direction": [0.0, 0.0, 1.0]}
+    ws.send(msgspec.msgpack.encode({"type": "ViewerCameraMessage", **camera}))
+    try:
+        _wait(lambda: set(station.panels) - before, 10, "the websocket client's panel")
+        (client_id,) = set(station.panels) - before
+        station.lease.acquire(client_id, station.lease.token, take_over=True)
+        _track(link, station)
+
+        def send(p: list[float]) -> float:
+            t = time.time() * 1e3
+            ws.send(
+                msgspec.msgpack.encode(
+                    {
+                        "type": "TransformControlsUpdateMessage",
+                        "name": "/target",
+                        "wxyz": [1.0, 0.0, 0.0, 0.0],
+                        "position": p,
+                        "owner": "",
+                    }
+                )
+            )
+            return t
+
+        return _gizmo_latency(link, station, send, args.commands)
+    finally:
+        ws.close()
+
+
+def run_bench_latency(args: argparse.Namespace) -> int:
+    with _sim_session(args) as (link, station):
+        run = _browser_run if args.client == "browser" else _ws_run
+        figures = run(args, link, station)
+    report(f"latency ({args.client} client)", figures, args.json)
     return 0

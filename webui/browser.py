@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -20,10 +21,18 @@ ARGS = (
 
 def launch_chromium(playwright, *, nice: int = 15):
     """Chromium renders WebGL in software here; niced, it cannot starve the onboard 100 Hz
-    loop when both share a small machine (in the field they run on different ones)."""
+    loop when both share a small machine (in the field they run on different ones).
+
+    Nice alone is not enough as root: Chromium raises its GPU process (the software WebGL
+    renderer, most of its CPU) to nice -8, above the onboard loop. Without CAP_SYS_NICE
+    (dropped by util-linux's setpriv) it cannot.
+    """
     if not Path(CHROMIUM).exists():
         raise FileNotFoundError(f"{CHROMIUM} is missing: apt-get install chromium")
+    keep_nice = ""
+    if shutil.which("setpriv"):
+        keep_nice = "setpriv --bounding-set -sys_nice --inh-caps -sys_nice "
     wrapper = Path(tempfile.mkdtemp(prefix="fh-chromium-")) / "chromium"
-    wrapper.write_text(f'#!/bin/sh\nexec nice -n {nice} {CHROMIUM} "$@"\n')
+    wrapper.write_text(f'#!/bin/sh\nexec {keep_nice}nice -n {nice} {CHROMIUM} "$@"\n')
     wrapper.chmod(0o755)
     return playwright.chromium.launch(executable_path=str(wrapper), args=list(ARGS))

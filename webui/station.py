@@ -27,6 +27,7 @@ from flyinghand.groundstation.cockpit import (
     link_lost,
     operator_message,
 )
+from flyinghand.groundstation.framegate import FrameGate, parse_shown
 from flyinghand.groundstation.lease import ControlLease, LeaseError
 from flyinghand.groundstation.link import Stream, VehicleLink
 from flyinghand.groundstation.telemetry import PLOTS, TelemetryHistory
@@ -69,6 +70,38 @@ _BROWSER_GLUE = """
       }));
     }, 20),
   };
+  window.__fhGlue.frames = "%(frames)s";
+  if (!window.__fhFrames) {
+    // Report each camera frame once the displayed <img> has decoded it (camera, seq, capture
+    // -> decoded ms): the station sends this browser its next frame only then. The blob behind
+    // each image URL is kept until then to read the frame's tag (a JPEG comment).
+    window.__fhFrames = [];
+    const blobs = new Map();
+    const create = URL.createObjectURL.bind(URL), revoke = URL.revokeObjectURL.bind(URL);
+    URL.createObjectURL = (obj) => {
+      const url = create(obj);
+      if (obj instanceof Blob && obj.type === "image/jpeg") blobs.set(url, obj);
+      return url;
+    };
+    URL.revokeObjectURL = (url) => { revoke(url); setTimeout(() => blobs.delete(url), 2000); };
+    document.addEventListener("load", (e) => {
+      const img = e.target, blob = img instanceof HTMLImageElement && blobs.get(img.src);
+      if (!blob) return;
+      blobs.delete(img.src);
+      img.decode().catch(() => {}).then(async () => {
+        const t = performance.timeOrigin + performance.now();
+        const head = new Uint8Array(await blob.slice(0, 96).arrayBuffer());
+        if (head[2] !== 0xff || head[3] !== 0xfe) return;
+        const tag = new TextDecoder().decode(head.slice(6, 4 + ((head[4] << 8) | head[5])));
+        const [fh, cam, seq, capture] = tag.split(":");
+        if (fh !== "fh") return;
+        const rec = [cam, +seq, 1000 * +capture, t];
+        window.__fhFrames.push(rec);
+        if (window.__fhFrames.length > 20000) window.__fhFrames.splice(0, 10000);
+        send(window.__fhGlue.frames, `${cam}:${seq}:${(t - rec[2]).toFixed(1)}`);
+      });
+    }, true);
+  }
   window.addEventListener("keydown", (e) => {
     if (e.key === "Escape") send("%(estop)s", true);
   });
@@ -87,6 +120,10 @@ class ClientPanel:
     pad_field: viser.GuiInputHandle
     estop: viser.GuiButtonHandle
     notice: viser.GuiMarkdownHandle
+    images: dict[str, viser.GuiImageHandle]
+    camera_line: viser.GuiMarkdownHandle
+    frames_field: viser.GuiInputHandle
+    gates: dict[str, FrameGate] = field(default_factory=dict)
     holds: dict[str, HoldConfirm] = field(default_factory=dict)
     pad: PadState | None = None
 
@@ -116,10 +153,9 @@ class GroundStation:
         gui = self.server.gui
         self.banner = gui.add_markdown("**connecting to the vehicle...**")
         self.status_line = gui.add_markdown("")
-        self.images = {
-            name: gui.add_image(np.zeros((48, 64, 3), np.uint8), label=f"{name} camera")
-            for name in CAMERAS
-        }
+        # Camera images are per browser (created on connect, placed here): each browser gets
+        # frames at the pace it shows them (FrameGate).
+        self._camera_order = self.status_line.order
         self.camera_line = gui.add_markdown("")
         self.messages = gui.add_markdown("")
         self.history = TelemetryHistory()
@@ -127,7 +163,6 @@ class GroundStation:
             self.plots = {key: _add_plot(gui, key) for key in PLOTS}
         self._telemetry_seen = -1
         self._next_plot = 0.0
-        self._frame_seen = dict.fromkeys(CAMERAS, -1)
         self._status_seen = 0
         self._log: list[str] = []
         self.panels: dict[int, ClientPanel] = {}
@@ -164,6 +199,13 @@ class GroundStation:
     # --- per-browser panel -----------------------------------------------------------------
     def _on_connect(self, client: viser.ClientHandle) -> None:
         g = client.gui
+        blank = np.zeros((48, 64, 3), np.uint8)
+        images = {
+            name: g.add_image(blank, label=f"{name} camera", order=self._camera_order + 0.1 * i)
+            for i, name in enumerate(CAMERAS, start=1)
+        }
+        camera_line = g.add_markdown("", order=self._camera_order + 0.5)
+        frames_field = g.add_text("frames shown", initial_value="", visible=False)
         with g.add_folder("Control"):
             role = g.add_markdown("watch-only")
             token = g.add_text("control token", initial_value="")
@@ -180,7 +222,11 @@ class GroundStation:
             estop = g.add_button("E-STOP (Esc)", color="red")
             notice = g.add_markdown("")
         pad_field = g.add_text("gamepad", initial_value="", visible=False)
-        panel = ClientPanel(client, role, readiness, token, pad_field, estop, notice)
+        panel = ClientPanel(
+            client, role, readiness, token, pad_field, estop, notice,
+            images, camera_line, frames_field,
+            gates={name: FrameGate() for name in CAMERAS},
+        )  # fmt: skip
         with self._lock:
             self.panels[client.client_id] = panel
 
@@ -193,10 +239,12 @@ class GroundStation:
             panel.holds[request] = HoldConfirm(hold_s=1.0, hz=10.0)
             buttons[request].on_hold(lambda _, r=request: self._held(panel, r), callback_hz=10.0)
         pad_field.on_update(lambda _: self._on_pad(panel))
+        frames_field.on_update(lambda _: self._on_frame_shown(panel))
         glue = _BROWSER_GLUE % {
             "token": token._impl.uuid,
             "pad": pad_field._impl.uuid,
             "estop": estop._impl.uuid,
+            "frames": frames_field._impl.uuid,
         }
         client._websock_connection.queue_message(viser_messages.RunJavascriptMessage(glue))
 
@@ -229,8 +277,15 @@ class GroundStation:
                 self._notify(panel, "Will not arm", why)
                 return
         if request == "track":
-            self._follow_vehicle(force=True)
+            self.start_tracking()
+            return
         self.link.send_mode(request)
+
+    def start_tracking(self) -> None:
+        """Anchor the target at the vehicle's EE (no jump) and ask onboard to track it."""
+        self._follow_vehicle(force=True)
+        self._send_target()  # a fresh target first: onboard will not track a stale one
+        self.link.send_mode("track")
 
     def _held(self, panel: ClientPanel, request: msg.ModeRequest) -> None:
         if panel.holds[request].feed(time.monotonic()):
@@ -251,6 +306,14 @@ class GroundStation:
         panel.pad = PadState(axes, buttons, time.monotonic())
         if self.jog.estop_pressed(panel.pad):
             self._estop(f"gamepad of browser {panel.client.client_id}")
+
+    def _on_frame_shown(self, panel: ClientPanel) -> None:
+        try:
+            camera, seq, latency_ms = parse_shown(panel.frames_field.value)
+            gate = panel.gates[camera]
+        except (ValueError, KeyError):
+            return  # a garbled report: the gate's timeout sends the next frame anyway
+        gate.on_shown(seq, latency_ms, time.monotonic())
 
     # --- target ----------------------------------------------------------------------------
     def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
@@ -349,23 +412,27 @@ class GroundStation:
 
     def _show_cameras(self, now: float) -> None:
         parts = []
+        panels = list(self.panels.values())
         for name in CAMERAS:
             stream = self.link.cameras.get(name)
             frame = stream.latest if stream is not None else None
             if stream is None or not isinstance(frame, msg.CameraFrame):
                 parts.append(f"{name}: no frames")
                 continue
-            if stream.count != self._frame_seen[name]:
-                self._frame_seen[name] = stream.count
-                img = self.images[name]
+            jpeg: bytes | None = None
+            for p in panels:
+                if not p.gates[name].offer(frame.seq, now):
+                    continue
+                if jpeg is None:
+                    # The tag tells the page which capture it decoded; a frame that is not a
+                    # JPEG goes as it came (and the gate's timeout paces it).
+                    try:
+                        jpeg = tag_jpeg(frame.jpeg, name, frame.seq, frame.capture_unix_s)
+                    except FrameTagError:
+                        jpeg = frame.jpeg
+                img = p.images[name]
                 # Pass the vehicle's JPEG through (viser 1.1.1 image props): no decode and
                 # re-encode on the ground, 0.2 ms instead of 1.3 ms per 640x480 frame.
-                # The tag lets a script in the page tell which capture it decoded (the latency
-                # benchmark reads it); a frame that is not a JPEG is shown as it came.
-                try:
-                    jpeg = tag_jpeg(frame.jpeg, name, frame.seq, frame.capture_unix_s)
-                except FrameTagError:
-                    jpeg = frame.jpeg
                 img._format = "jpeg"
                 img._data = jpeg
             if frame.capture_unix_s > 0:  # age since capture, when the camera gives wall time
@@ -373,7 +440,14 @@ class GroundStation:
             else:
                 age_ms = 1e3 * (_age(stream) or 0.0)
             parts.append(f"{name}: {stream.rate_hz():.1f} fps, {age_ms:.0f} ms old")
-        self.camera_line.content = " · ".join(parts)
+        self.camera_line.content = "arriving: " + " · ".join(parts)
+        for p in panels:
+            shown = []
+            for name, gate in p.gates.items():
+                lat = gate.latency_p50_ms()
+                age = "" if lat is None else f", {lat:.0f} ms capture→shown"
+                shown.append(f"{name}: {gate.shown_rate_hz(now):.1f} fps{age}")
+            p.camera_line.content = "in this browser: " + " · ".join(shown)
 
     def _record(self, now: float, tel: msg.Telemetry) -> None:
         if self.link.telemetry.count != self._telemetry_seen:
