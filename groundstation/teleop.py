@@ -14,6 +14,10 @@ import numpy as np
 from flyinghand.shared.rotations import Array, exp_so3
 
 
+class HostPadError(RuntimeError):
+    """The ground-station host's gamepad layer (SDL) could not start."""
+
+
 @dataclass(frozen=True)
 class PadState:
     """One reading of a pad: axes in [-1, 1], buttons pressed or not, when it was read."""
@@ -138,3 +142,26 @@ class TargetJog:
     def estop_pressed(self, pad: PadState | None) -> bool:
         """E-stop works without the deadman, from any pad reading."""
         return pad is not None and self._button(pad, self.map.estop)
+
+
+def choose_pad(
+    browser: PadState | None, host: PadState | None, now: float, cfg: TeleopConfig = TeleopConfig()
+) -> tuple[PadState | None, str]:
+    """Which pad drives the target: the controlling browser's, while it reports one (the
+    operator holds it), else the ground-station host's; (None, "none") when neither is fresh."""
+    for pad, source in ((browser, "browser"), (host, "host")):
+        if pad is not None and now - pad.stamp <= cfg.stale_after:
+            return pad, source
+    return None, "none"
+
+
+class PressEdge:
+    """True once per press of a button (a held e-stop sends one command, not fifty a second)."""
+
+    def __init__(self) -> None:
+        self._down = False
+
+    def pressed(self, down: bool) -> bool:
+        fired = down and not self._down
+        self._down = down
+        return fired

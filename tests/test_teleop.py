@@ -119,3 +119,22 @@ def test_readiness_names_why_the_vehicle_will_not_arm():
     assert "e-stop" in arm_readiness(state(Mode.ESTOP), 0.0, True)
     assert "already armed" in arm_readiness(state(Mode.HOVER), 0.0, True)
     assert arm_readiness(state(Mode.DISARMED), 0.0, True) is None
+
+
+def test_browser_pad_wins_while_fresh_then_the_host_pad():
+    from flyinghand.groundstation.teleop import choose_pad
+
+    b, h = pad(stamp=10.0), pad(stamp=10.0)
+    assert choose_pad(b, h, now=10.1) == (b, "browser")
+    assert choose_pad(b, h, now=10.3) == (None, "none")  # both stale
+    assert choose_pad(pad(stamp=9.0), pad(stamp=10.2), now=10.3)[1] == "host"
+    assert choose_pad(None, None, now=0.0) == (None, "none")
+
+
+def test_press_edge_fires_once_per_press():
+    from flyinghand.groundstation.teleop import PressEdge
+
+    e = PressEdge()
+    assert [e.pressed(d) for d in (False, True, True, True, False, True)] == [
+        False, True, False, False, False, True,
+    ]  # fmt: skip

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from flyinghand.groundstation.hostpad import HostGamepad, sdl2
 from flyinghand.shared.messages import Mode
 from flyinghand.webui.browser import CHROMIUM, launch_chromium
 
@@ -25,8 +26,8 @@ pytestmark = pytest.mark.skipif(
 FAKE_PAD = """
 window.__pad = {axes: [0, 0, 0, 0], buttons: new Array(17).fill(false)};
 navigator.getGamepads = () => [{
-  id: "fake", index: 0, connected: true, mapping: "standard", timestamp: performance.now(),
-  axes: window.__pad.axes,
+  id: "fake", index: 0, connected: !window.__pad.unplugged, mapping: "standard",
+  timestamp: performance.now(), axes: window.__pad.axes,
   buttons: window.__pad.buttons.map((p) => ({pressed: p, touched: p, value: p ? 1 : 0})),
 }];
 """
@@ -65,7 +66,11 @@ def flight(tmp_path_factory):
     # another machine).
     os.nice(5)
     link = VehicleLink(TransportConfig(connect=(endpoint,)))
-    station = GroundStation(link, load_vehicle_params(), token="test-token-123", port=0)
+    host_pad = HostGamepad()
+    host_pad.start()
+    station = GroundStation(
+        link, load_vehicle_params(), token="test-token-123", port=0, host_pad=host_pad
+    )
     station.start()
     try:
         wait_for(lambda: link.state.latest is not None, 60, "vehicle state")
@@ -180,6 +185,25 @@ def test_cockpit_in_the_browser(flight, browser):
     time.sleep(0.5)
     assert np.allclose(station.jog.pos, held), "kept drifting after the deadman was released"
     page.evaluate("window.__pad.axes[3] = 0.0")
+
+    # A pad on the ground-station host (SDL; here SDL's virtual controller) takes over once the
+    # browser's pad is unplugged, with the same deadman rule, and freezes when it is pulled.
+    page.evaluate("window.__pad.unplugged = true")
+    index = sdl2.SDL_JoystickAttachVirtual(sdl2.SDL_JOYSTICK_TYPE_GAMECONTROLLER, 6, 15, 0)
+    js = sdl2.SDL_JoystickOpen(index)
+    page.get_by_text("gamepad: host (Virtual Controller)").first.wait_for(timeout=10_000)
+    sdl2.SDL_JoystickSetVirtualAxis(js, 3, -32768)  # right stick up
+    before = station.jog.pos.copy()
+    time.sleep(0.5)
+    assert np.allclose(station.jog.pos, before), "host pad moved without the deadman"
+    sdl2.SDL_JoystickSetVirtualButton(js, 10, 1)  # SDL right shoulder = standard button 5
+    wait_for(lambda: station.jog.pos[2] > before[2] + 0.03, 15, "the host pad to raise it")
+    sdl2.SDL_JoystickClose(js)
+    sdl2.SDL_JoystickDetachVirtual(index)  # pulled out with the deadman held
+    time.sleep(0.3)
+    held = station.jog.pos.copy()
+    time.sleep(0.5)
+    assert np.allclose(station.jog.pos, held), "kept drifting after the host pad was pulled"
 
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "ui_main.png"))

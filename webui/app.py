@@ -40,15 +40,32 @@ def add_ground_args(p: argparse.ArgumentParser, *, with_connect: bool = True) ->
     p.add_argument(
         "--token", default=None, help="control token (default: a random one, printed in the URL)"
     )
+    p.add_argument(
+        "--host-gamepad",
+        action="store_true",
+        help="also read a gamepad plugged into this machine (SDL): it drives the target for the "
+        "browser that has control while that browser reports no gamepad of its own",
+    )
 
 
 def open_station(args: argparse.Namespace, connect: list[str]):
     from flyinghand.webui.station import GroundStation
 
     params = load_vehicle_params(args.params)
+    host_pad = None
+    if args.host_gamepad:
+        from flyinghand.groundstation.hostpad import HostGamepad
+
+        host_pad = HostGamepad()  # raises HostPadError, naming SDL's reason
+        host_pad.start()
     link = VehicleLink(TransportConfig(connect=tuple(connect)), Keys(args.vehicle_id))
     station = GroundStation(
-        link, params, token=args.token or new_token(), host=args.host, port=args.port
+        link,
+        params,
+        token=args.token or new_token(),
+        host=args.host,
+        port=args.port,
+        host_pad=host_pad,
     )
     station.start()
     return link, station

@@ -28,10 +28,11 @@ from flyinghand.groundstation.cockpit import (
     operator_message,
 )
 from flyinghand.groundstation.framegate import FrameGate, parse_shown
+from flyinghand.groundstation.hostpad import HostGamepad
 from flyinghand.groundstation.lease import ControlLease, LeaseError
 from flyinghand.groundstation.link import Stream, VehicleLink
 from flyinghand.groundstation.telemetry import PLOTS, TelemetryHistory
-from flyinghand.groundstation.teleop import PadState, TargetJog
+from flyinghand.groundstation.teleop import PadState, PressEdge, TargetJog, choose_pad
 from flyinghand.onboard.safety import SafetyConfig
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
@@ -126,6 +127,7 @@ class ClientPanel:
     gates: dict[str, FrameGate] = field(default_factory=dict)
     holds: dict[str, HoldConfirm] = field(default_factory=dict)
     pad: PadState | None = None
+    pad_estop: PressEdge = field(default_factory=PressEdge)
 
 
 class GroundStation:
@@ -139,12 +141,18 @@ class GroundStation:
         port: int = 8080,
         safety: SafetyConfig = SafetyConfig(),
         rate_hz: float = 30.0,
+        host_pad: HostGamepad | None = None,
     ) -> None:
         self.link = link
         self.params = params
         self.lease = ControlLease(token)
         self.safety = safety
         self.period = 1.0 / rate_hz
+        self.host_pad = host_pad
+        """A pad on this host (SDL): drives the target for the controlling browser while that
+        browser reports no pad of its own; its e-stop button works whoever has control."""
+        self._host_estop = PressEdge()
+        self.pad_source = "none"
         self.server = viser.ViserServer(host=host, port=port, label="flyinghand ground station")
         self.host, self.port = host, self.server.get_port()
         self.scene = VehicleScene(
@@ -194,6 +202,8 @@ class GroundStation:
         for t in (self._thread, self._sender):
             if t.is_alive():
                 t.join(timeout=2.0)
+        if self.host_pad is not None:
+            self.host_pad.close()
         self.server.stop()
 
     # --- per-browser panel -----------------------------------------------------------------
@@ -304,7 +314,7 @@ class GroundStation:
         except (ValueError, KeyError, TypeError):
             return  # a malformed reading is no input: the target stays where it is
         panel.pad = PadState(axes, buttons, time.monotonic())
-        if self.jog.estop_pressed(panel.pad):
+        if panel.pad_estop.pressed(self.jog.estop_pressed(panel.pad)):
             self._estop(f"gamepad of browser {panel.client.client_id}")
 
     def _on_frame_shown(self, panel: ClientPanel) -> None:
@@ -394,8 +404,14 @@ class GroundStation:
             self._show_cameras(now)
         holder = self.lease.holder
         panel = self.panels.get(holder) if holder is not None else None
+        host = self.host_pad.latest if self.host_pad is not None else None
+        if self._host_estop.pressed(self.jog.estop_pressed(host)):
+            self._estop(f"gamepad on the ground-station host ({self.host_pad.name})")
+        pad, self.pad_source = choose_pad(
+            panel.pad if panel is not None else None, host, now, self.jog.cfg
+        )
         with self._lock:
-            moved = panel is not None and self.jog.step(panel.pad, now, dt)
+            moved = panel is not None and self.jog.step(pad, now, dt)
         if moved:
             g = self.scene.gizmo
             g.position = tuple(self.jog.pos)
@@ -479,6 +495,10 @@ class GroundStation:
         ]
         if rates:
             parts.append("cameras " + ", ".join(rates))
+        if self.pad_source == "host" and self.host_pad is not None:
+            parts.append(f"gamepad: host ({self.host_pad.name})")
+        elif self.pad_source == "browser":
+            parts.append("gamepad: browser")
         self.status_line.content = " · ".join(parts)
 
     def _show_messages(self) -> None:
