@@ -109,6 +109,11 @@ def _parser() -> argparse.ArgumentParser:
         help="render the browser's 3D view at this pixel ratio (viser's fixedDpr URL option)",
     )
     lat.add_argument(
+        "--hide-3d",
+        action="store_true",
+        help="hide the browser's 3D view (shows what software WebGL costs the camera feeds)",
+    )
+    lat.add_argument(
         "--client",
         choices=["browser", "ws"],
         default="browser",

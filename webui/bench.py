@@ -43,6 +43,11 @@ _SEND = """([p]) => { const t = performance.timeOrigin + performance.now();
   return t; }"""
 
 
+# The viewer's WebGL canvas (the only large one) hidden: what the software renderer costs.
+_HIDE_3D = """() => document.querySelectorAll("canvas").forEach((c) => {
+  if (c.width > 300) c.parentElement.style.display = "none"; })"""
+
+
 def _wait(predicate, timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -158,6 +163,8 @@ def _browser_run(args, link, station) -> dict[str, float]:
             page = browser.new_page(viewport={"width": 960, "height": 720})
             page.goto(station.url + (f"&fixedDpr={args.dpr}" if args.dpr else ""))
             page.get_by_text("you have control").wait_for(timeout=30_000)
+            if args.hide_3d:
+                page.evaluate(_HIDE_3D)
             _track(link, station)
             figures = _camera_figures(page, link, args.camera_seconds)
             figures.update(
@@ -220,5 +227,7 @@ def run_bench_latency(args: argparse.Namespace) -> int:
     with _sim_session(args) as (link, station):
         run = _browser_run if args.client == "browser" else _ws_run
         figures = run(args, link, station)
-    report(f"latency ({args.client} client)", figures, args.json)
+    hidden = args.hide_3d and args.client == "browser"
+    variant = args.client + (", 3D view hidden" if hidden else "")
+    report(f"latency ({variant} client)", figures, args.json)
     return 0
