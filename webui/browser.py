@@ -19,7 +19,7 @@ ARGS = (
 )
 
 
-def launch_chromium(playwright, *, nice: int = 15):
+def launch_chromium(playwright, *, nice: int = 5):
     """Chromium renders WebGL in software here; niced, it cannot starve the onboard 100 Hz
     loop when both share a small machine (in the field they run on different ones).
 

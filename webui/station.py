@@ -291,10 +291,21 @@ class GroundStation:
             return
         self.link.send_mode(request)
 
-    def start_tracking(self) -> None:
-        """Anchor the target at the vehicle's EE (no jump) and ask onboard to track it."""
+    def start_tracking(self, ack_timeout_s: float = 0.5) -> None:
+        """Anchor the target at the vehicle's EE (no jump) and ask onboard to track it.
+
+        Onboard refuses to track without a fresh target, and the target and the mode command
+        travel on different Zenoh publishers (different priorities), so the mode may overtake
+        the target: send the target first and wait (briefly) until onboard has accepted it.
+        """
         self._follow_vehicle(force=True)
-        self._send_target()  # a fresh target first: onboard will not track a stale one
+        seq = self._send_target()
+        deadline = time.monotonic() + ack_timeout_s
+        while seq > 0 and time.monotonic() < deadline:
+            state = self.link.state.latest
+            if isinstance(state, msg.VehicleState) and state.target_ack_seq >= seq:
+                break
+            time.sleep(0.005)
         self.link.send_mode("track")
 
     def _held(self, panel: ClientPanel, request: msg.ModeRequest) -> None:
