@@ -13,6 +13,7 @@ from flyinghand.shared.kinematics import tool_rotation
 from flyinghand.shared.rotations import Array, matrix_to_quat, rot_x
 from flyinghand.shared.rotors import rotor_frames
 from flyinghand.shared.vehicle import VehicleParams
+from flyinghand.shared.world import WORLD_OBJECTS
 
 # Collision groups: world <-> vehicle and world <-> arm collide; arm never collides with the
 # base in the plant (the MPC keeps them apart with a constraint instead).
@@ -154,17 +155,14 @@ def _actuators_xml(p: VehicleParams) -> str:
 
 
 def _scene_xml() -> str:
+    objects = "".join(
+        f'<geom name="{o.name}" type="{o.shape}" pos="{_v(o.pos)}" size="{_v(o.size)}" '
+        f'rgba="{_v(o.rgba)}" {_WORLD}/>'
+        for o in WORLD_OBJECTS
+    )
     return (
         '<light pos="0 0 4" dir="0 0 -1" directional="true" diffuse=".7 .7 .7" castshadow="false"/>'
-        f'<geom name="floor" type="plane" size="8 8 0.1" material="grid" {_WORLD}/>'
-        f'<geom name="table" type="box" pos="0.9 0.9 0.35" size="0.4 0.3 0.35" '
-        f'rgba=".55 .4 .25 1" {_WORLD}/>'
-        f'<geom name="wall" type="box" pos="2.6 0 1.2" size="0.05 2.5 1.2" rgba=".75 .75 .8 1" '
-        f"{_WORLD}/>"
-        f'<geom name="marker_red" type="box" pos="0.9 0.8 0.75" size="0.05 0.05 0.05" '
-        f'rgba=".9 .1 .1 1" {_WORLD}/>'
-        f'<geom name="marker_blue" type="cylinder" pos="1.0 1.05 0.76" size="0.04 0.06" '
-        f'rgba=".1 .3 .9 1" {_WORLD}/>'
+        f'<geom name="floor" type="plane" size="8 8 0.1" material="grid" {_WORLD}/>{objects}'
     )
 
 

@@ -62,3 +62,12 @@ def test_mjcf_matches_pinocchio_free_of_our_code(params):
 def test_ee_frame_is_world_aligned_at_default_pose(params):
     T = ee_pose_world(params.arm, np.zeros(3), np.eye(3), np.array(params.arm.theta_default))
     assert np.allclose(T[:3, :3], np.eye(3), atol=1e-12)
+
+
+def test_world_objects_are_in_the_twin(params):
+    from flyinghand.shared.world import WORLD_OBJECTS
+
+    model = mujoco.MjModel.from_xml_string(build_mjcf(params))
+    for o in WORLD_OBJECTS:
+        g = model.geom(o.name)
+        assert np.allclose(g.pos, o.pos) and np.allclose(g.size[: len(o.size)], o.size)

@@ -11,6 +11,7 @@ from flyinghand.shared.kinematics import base_to_arm, dh_chain
 from flyinghand.shared.rotations import Array, quat_to_matrix
 from flyinghand.shared.rotors import rotor_frames
 from flyinghand.shared.vehicle import VehicleParams
+from flyinghand.shared.world import WORLD_OBJECTS
 
 TRAIL = 300
 """Points kept in the target and achieved EE trails (10 s at 30 Hz)."""
@@ -41,6 +42,10 @@ class VehicleScene:
         # operator needs; the environment map is lighting only, kept off for the same reason.
         scene.configure_default_lights(True, cast_shadow=False)
         scene.configure_environment_map(None)
+        # Without the environment map, faces away from the default lights render black.
+        scene.add_light_hemisphere(
+            "/hemisphere", sky_color=(255, 255, 255), ground_color=(120, 120, 130), intensity=1.2
+        )
         scene.add_grid("/floor", width=8.0, height=8.0, cell_size=0.5, position=(0, 0, 0))
         lo, hi = (np.array(v, float) for v in workspace)
         corners = np.array(
@@ -67,6 +72,23 @@ class VehicleScene:
             thickness=2.0,
             thickness_units="screen",
         )
+        for o in WORLD_OBJECTS:
+            colour = tuple(int(255 * c) for c in o.rgba[:3])
+            if o.shape == "box":
+                scene.add_box(
+                    f"/world/{o.name}",
+                    dimensions=tuple(2 * v for v in o.size),
+                    color=colour,
+                    position=o.pos,
+                )
+            else:
+                scene.add_cylinder(  # along z, as in MuJoCo
+                    f"/world/{o.name}",
+                    radius=o.size[0],
+                    height=2 * o.size[1],
+                    color=colour,
+                    position=o.pos,
+                )
         half = np.array(params.base.body_half_extents)
         self.base = scene.add_frame("/vehicle", axes_length=0.25, axes_radius=0.008)
         scene.add_box("/vehicle/body", dimensions=tuple(2 * half), color=(60, 60, 70))

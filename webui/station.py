@@ -155,6 +155,11 @@ class GroundStation:
         self.pad_source = "none"
         self.server = viser.ViserServer(host=host, port=port, label="flyinghand ground station")
         self.host, self.port = host, self.server.get_port()
+        # Behind and above the vehicle's start, looking towards the task table (the wall is on
+        # the far side).
+        self.server.initial_camera.position = (-2.2, -2.0, 2.2)
+        self.server.initial_camera.look_at = (0.5, 0.4, 0.9)
+        self.server.initial_camera.up = (0.0, 0.0, 1.0)
         self.scene = VehicleScene(
             self.server.scene, params, (safety.workspace_lo, safety.workspace_hi)
         )
