@@ -13,13 +13,15 @@ class HoldConfirm:
     """Fires once when a button has been held for ``hold_s`` without a gap.
 
     Fed by the browser's hold events (viser sends them at ``hz`` while the pointer is down):
-    a gap of more than two event periods means the button was released, and the count starts
-    again.
+    a gap of more than ``gap_s`` means the button was released, and the count starts again.
+    The gap allows for a busy browser or link delivering the events unevenly (two periods
+    were too tight for a software-rendering browser on a loaded machine: holds never
+    confirmed); the price is that a release and a new press within it count as one hold.
     """
 
-    def __init__(self, hold_s: float = 1.0, hz: float = 10.0) -> None:
+    def __init__(self, hold_s: float = 1.0, hz: float = 10.0, gap_s: float = 0.4) -> None:
         self.hold_s = hold_s
-        self.gap_s = 2.0 / hz
+        self.gap_s = max(gap_s, 2.0 / hz)
         self._start: float | None = None
         self._last = -1e9
         self._fired = False

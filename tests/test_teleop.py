@@ -89,6 +89,10 @@ def test_hold_to_confirm_fires_once_after_a_continuous_hold():
     assert fired.count(True) == 1 and fired.index(True) == 10
     # Released (a 0.5 s gap), then a short press: nothing.
     assert not any(h.feed(2.0 + t / 10) for t in range(5))
+    # Events delivered unevenly (a 0.3 s hiccup) still add up to one hold.
+    h = HoldConfirm(hold_s=1.0, hz=10.0)
+    times = [0.0, 0.1, 0.2, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
+    assert [h.feed(t) for t in times].index(True) == len(times) - 1
 
 
 def test_readiness_names_why_the_vehicle_will_not_arm():

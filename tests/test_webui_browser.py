@@ -184,6 +184,18 @@ def test_cockpit_in_the_browser(flight, browser):
     held = station.jog.pos.copy()
     time.sleep(0.5)
     assert np.allclose(station.jog.pos, held), "kept drifting after the deadman was released"
+    # A hidden tab sends nothing, so the target freezes even with the deadman held.
+    page.evaluate("window.__pad.buttons[5] = true")
+    moving = station.jog.pos[2]
+    wait_for(lambda: station.jog.pos[2] > moving + 0.01, 10, "the pad to move it again")
+    page.evaluate(
+        "Object.defineProperty(document, 'hidden', {configurable: true, get: () => true})"
+    )
+    time.sleep(0.4)
+    held = station.jog.pos.copy()
+    time.sleep(0.5)
+    assert np.allclose(station.jog.pos, held), "kept drifting while the tab was hidden"
+    page.evaluate("delete document.hidden; window.__pad.buttons[5] = false")
     page.evaluate("window.__pad.axes[3] = 0.0")
 
     # A pad on the ground-station host (SDL; here SDL's virtual controller) takes over once the
@@ -207,6 +219,24 @@ def test_cockpit_in_the_browser(flight, browser):
 
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "ui_main.png"))
+
+    # Land is hold-to-confirm: a click does nothing, a 1.5 s hold lands.
+    land = _button(page, "Land (hold 1 s)")
+    land.click()
+    time.sleep(1.0)
+    changes = [st.reason for st in link.statuses if st.code == "mode_changed"]
+    assert _mode(link) != Mode.LAND, f"a click landed: {changes[-3:]}"
+
+    def hold_land() -> bool:
+        if _mode(link) != Mode.LAND:
+            land.hover()
+            page.mouse.down()
+            time.sleep(1.6)
+            page.mouse.up()
+            time.sleep(0.5)
+        return _mode(link) == Mode.LAND
+
+    wait_for(hold_land, 20, "LAND after holding the button", interval=0.5)
 
     # A second browser without the token watches: it cannot command, it can e-stop.
     watcher = browser.new_context(viewport={"width": 640, "height": 480}).new_page()
@@ -239,4 +269,17 @@ def test_cockpit_in_the_browser(flight, browser):
     time.sleep(1.0)
     assert _mode(link) == Mode.ESTOP, "e-stop did not latch"
     assert onboard.poll() is None
+
+    # The hotkey and the gamepad's e-stop button send it too (onboard accepts each; latched).
+    def accepted_estops() -> int:
+        return sum(1 for st in link.statuses if st.accepted and st.reason.startswith("e-stop"))
+
+    n = accepted_estops()
+    page.keyboard.press("Escape")
+    wait_for(lambda: accepted_estops() == n + 1, 10, "an e-stop from the Esc key")
+    page.evaluate("window.__pad.unplugged = false; window.__pad.buttons[8] = true")
+    wait_for(lambda: accepted_estops() == n + 2, 10, "an e-stop from the gamepad button")
+    time.sleep(1.0)
+    assert accepted_estops() == n + 2  # one command per press, not one per pad reading
+    assert _mode(link) == Mode.ESTOP
     ctx.close()

@@ -71,7 +71,7 @@ _BROWSER_GLUE = """
       }));
     }, 20),
   };
-  window.__fhGlue.frames = "%(frames)s";
+  window.__fhGlue.frames = %(frames)s;  // camera -> its report field
   if (!window.__fhFrames) {
     // Report each camera frame once the displayed <img> has decoded it (camera, seq, capture
     // -> decoded ms): the station sends this browser its next frame only then. The blob behind
@@ -99,7 +99,8 @@ _BROWSER_GLUE = """
         const rec = [cam, +seq, 1000 * +capture, t];
         window.__fhFrames.push(rec);
         if (window.__fhFrames.length > 20000) window.__fhFrames.splice(0, 10000);
-        send(window.__fhGlue.frames, `${cam}:${seq}:${(t - rec[2]).toFixed(1)}`);
+        const field = window.__fhGlue.frames[cam];
+        if (field) send(field, `${cam}:${seq}:${(t - rec[2]).toFixed(1)}`);
       });
     }, true);
   }
@@ -123,7 +124,8 @@ class ClientPanel:
     notice: viser.GuiMarkdownHandle
     images: dict[str, viser.GuiImageHandle]
     camera_line: viser.GuiMarkdownHandle
-    frames_field: viser.GuiInputHandle
+    frames_fields: dict[str, viser.GuiInputHandle]
+    """One per camera: two reports to one field in the same instant would merge into one."""
     gates: dict[str, FrameGate] = field(default_factory=dict)
     holds: dict[str, HoldConfirm] = field(default_factory=dict)
     pad: PadState | None = None
@@ -220,7 +222,10 @@ class GroundStation:
             for i, name in enumerate(CAMERAS, start=1)
         }
         camera_line = g.add_markdown("", order=self._camera_order + 0.5)
-        frames_field = g.add_text("frames shown", initial_value="", visible=False)
+        frames_fields = {
+            name: g.add_text(f"{name} frames shown", initial_value="", visible=False)
+            for name in CAMERAS
+        }
         with g.add_folder("Control"):
             role = g.add_markdown("watch-only")
             token = g.add_text("control token", initial_value="")
@@ -239,7 +244,7 @@ class GroundStation:
         pad_field = g.add_text("gamepad", initial_value="", visible=False)
         panel = ClientPanel(
             client, role, readiness, token, pad_field, estop, notice,
-            images, camera_line, frames_field,
+            images, camera_line, frames_fields,
             gates={name: FrameGate() for name in CAMERAS},
         )  # fmt: skip
         with self._lock:
@@ -254,12 +259,13 @@ class GroundStation:
             panel.holds[request] = HoldConfirm(hold_s=1.0, hz=10.0)
             buttons[request].on_hold(lambda _, r=request: self._held(panel, r), callback_hz=10.0)
         pad_field.on_update(lambda _: self._on_pad(panel))
-        frames_field.on_update(lambda _: self._on_frame_shown(panel))
+        for name, f in frames_fields.items():
+            f.on_update(lambda _, n=name: self._on_frame_shown(panel, n))
         glue = _BROWSER_GLUE % {
             "token": token._impl.uuid,
             "pad": pad_field._impl.uuid,
             "estop": estop._impl.uuid,
-            "frames": frames_field._impl.uuid,
+            "frames": json.dumps({n: f._impl.uuid for n, f in frames_fields.items()}),
         }
         client._websock_connection.queue_message(viser_messages.RunJavascriptMessage(glue))
 
@@ -333,13 +339,13 @@ class GroundStation:
         if panel.pad_estop.pressed(self.jog.estop_pressed(panel.pad)):
             self._estop(f"gamepad of browser {panel.client.client_id}")
 
-    def _on_frame_shown(self, panel: ClientPanel) -> None:
+    def _on_frame_shown(self, panel: ClientPanel, field: str) -> None:
         try:
-            camera, seq, latency_ms = parse_shown(panel.frames_field.value)
-            gate = panel.gates[camera]
-        except (ValueError, KeyError):
+            camera, seq, latency_ms = parse_shown(panel.frames_fields[field].value)
+        except ValueError:
             return  # a garbled report: the gate's timeout sends the next frame anyway
-        gate.on_shown(seq, latency_ms, time.monotonic())
+        if camera == field:
+            panel.gates[camera].on_shown(seq, latency_ms, time.monotonic())
 
     # --- target ----------------------------------------------------------------------------
     def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
