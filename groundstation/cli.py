@@ -43,6 +43,16 @@ def _parser() -> argparse.ArgumentParser:
     )
     add_ground_args(ground)
 
+    dataset = sub.add_parser(
+        "dataset",
+        help="inspect or check a recorded dataset (LeRobotDataset v3.0)",
+        description="info: what a dataset holds; check: read every file and report each "
+        "inconsistency (exit status 1 if any).",
+    )
+    dataset_sub = dataset.add_subparsers(dest="dataset", required=True, metavar="ACTION")
+    for name, text in (("info", "episodes, frames, tasks, size"), ("check", "consistency")):
+        dataset_sub.add_parser(name, help=text).add_argument("dir", help="dataset directory")
+
     bench = sub.add_parser(
         "bench",
         help="run a benchmark and print its table",
@@ -144,6 +154,10 @@ def main(argv: list[str] | None = None) -> int:
             from flyinghand.webui.app import run_ground
 
             return run_ground(args)
+        if args.command == "dataset":
+            from flyinghand.groundstation.dataset.cli import run_dataset
+
+            return run_dataset(args)
         if args.command == "bench" and args.bench == "twin":
             from flyinghand.onboard.bench.twin import run_bench_twin
 

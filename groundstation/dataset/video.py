@@ -1,0 +1,106 @@
+"""One camera's video for one episode, encoded while it is recorded (PyAV / FFmpeg).
+
+Frames go through a bounded queue to a worker thread that decodes the camera's JPEG and
+encodes it (FFmpeg releases the GIL), so the recording loop never waits on the codec and there
+is no encoding wait between episodes. Frame ``n`` gets pts ``n`` in a 1/fps time base: its
+timestamp is exactly ``n / fps``, as LeRobot's format requires.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+
+ENCODERS = {"h264": ("libx264", {"preset": "ultrafast", "crf": "23"}), "av1": ("libsvtav1", {})}
+"""info.json codec name -> (FFmpeg encoder, options). h264 by default: it keeps up on two
+cores; LeRobot reads both."""
+
+
+class VideoError(RuntimeError):
+    pass
+
+
+class VideoEncoder:
+    def __init__(
+        self, path: Path, width: int, height: int, fps: int, codec: str = "h264", depth: int = 256
+    ) -> None:
+        if codec not in ENCODERS:
+            raise VideoError(f"unknown codec {codec!r} (have: {', '.join(ENCODERS)})")
+        name, options = ENCODERS[codec]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path, self.width, self.height = path, width, height
+        self._container = av.open(str(path), mode="w")
+        self._stream = self._container.add_stream(name, rate=fps, options=dict(options))
+        self._stream.width, self._stream.height = width, height
+        self._stream.pix_fmt = "yuv420p"
+        self._queue: queue.Queue[bytes | np.ndarray | None] = queue.Queue(maxsize=depth)
+        self.frames = 0
+        self.dropped = 0
+        self._error: Exception | None = None
+        self._thread = threading.Thread(target=self._run, name=f"encode-{path.name}", daemon=True)
+        self._thread.start()
+
+    def add(self, image: bytes | np.ndarray, timeout: float = 5.0) -> bool:
+        """Queue a frame (JPEG bytes or an RGB array). A full queue makes the caller wait
+        (up to ``timeout``) rather than drop it: a dropped frame would misalign video and
+        data. False (and counted) only if the encoder is stuck that long."""
+        if self._error is not None:
+            raise VideoError(f"encoding {self.path} failed: {self._error}") from self._error
+        try:
+            self._queue.put(image, timeout=timeout)
+        except queue.Full:
+            self.dropped += 1
+            return False
+        return True
+
+    def _run(self) -> None:
+        try:
+            while (item := self._queue.get()) is not None:
+                rgb = item if isinstance(item, np.ndarray) else _decode_jpeg(item)
+                if rgb.shape[:2] != (self.height, self.width):
+                    rgb = cv2.resize(rgb, (self.width, self.height))
+                frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
+                frame.pts = self.frames
+                self._container.mux(self._stream.encode(frame))
+                self.frames += 1
+        except Exception as exc:  # surfaced on the next add() or close()
+            self._error = exc
+
+    def close(self) -> int:
+        """Flush and close; returns the frames written."""
+        self._queue.put(None)
+        self._thread.join()
+        try:
+            if self._error is None:
+                self._container.mux(self._stream.encode(None))
+        finally:
+            self._container.close()
+        if self._error is not None:
+            raise VideoError(f"encoding {self.path} failed: {self._error}") from self._error
+        return self.frames
+
+
+def _decode_jpeg(jpeg: bytes) -> np.ndarray:
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise VideoError("a camera frame is not a decodable JPEG")
+    return bgr[:, :, ::-1]
+
+
+def read_frames(path: Path) -> list[np.ndarray]:
+    """Every frame of a video as RGB arrays (for checks and tests)."""
+    with av.open(str(path)) as c:
+        return [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+
+
+def count_frames(path: Path) -> tuple[int, list[float]]:
+    """(frames, their timestamps in s) by decoding the whole file."""
+    with av.open(str(path)) as c:
+        stream = c.streams.video[0]
+        times = [float(f.pts * stream.time_base) for f in c.decode(stream)]
+    return len(times), times

@@ -1,0 +1,312 @@
+"""Record episodes into a LeRobotDataset v3.0 directory, one complete episode at a time.
+
+An episode is staged under ``.staging/`` while it records (data rows in memory, each camera
+streaming into its own video file), and becomes part of the dataset only in ``keep()``: its
+files are renamed into place, then the episodes table — the dataset's source of truth — is
+rewritten atomically, then info.json and stats.json. A crash at any point loses at most the
+episode being recorded: on reopen, staging and any files no episode row refers to are removed,
+and info.json is rebuilt from the episodes table.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from flyinghand.groundstation.dataset.layout import (
+    CHUNKS_SIZE,
+    CODEBASE_VERSION,
+    DATA_PATH,
+    EPISODES_PATH,
+    INFO_PATH,
+    STAGING,
+    STATS_PATH,
+    TASKS_PATH,
+    VIDEO_PATH,
+    DatasetError,
+    VectorFeature,
+    VideoFeature,
+    data_path,
+    episode_location,
+    features_schema,
+    read_info,
+    video_path,
+    write_json_atomic,
+)
+from flyinghand.groundstation.dataset.stats import merge_stats, vector_stats
+from flyinghand.groundstation.dataset.video import VideoEncoder
+
+
+def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".parquet.tmp")
+    pq.write_table(table, tmp)
+    tmp.replace(path)
+
+
+@dataclass
+class Event:
+    t: float
+    """Seconds since the episode started."""
+    kind: str
+    detail: str = ""
+
+
+@dataclass
+class EpisodeRecorder:
+    """One episode being recorded; get it from ``DatasetWriter.start_episode``."""
+
+    writer: DatasetWriter
+    episode_index: int
+    task: str
+    staging: Path
+    encoders: dict[str, VideoEncoder]
+    columns: dict[str, list[np.ndarray]]
+    events: list[Event] = field(default_factory=list)
+    started: float = field(default_factory=time.monotonic)
+    done: bool = False
+
+    @property
+    def frames(self) -> int:
+        return len(next(iter(self.columns.values()))) if self.columns else 0
+
+    def add_frame(self, values: dict[str, np.ndarray], images: dict[str, bytes]) -> None:
+        """One row: every vector feature and one image (JPEG bytes or RGB) per camera."""
+        if self.done:
+            raise DatasetError(f"episode {self.episode_index} is already closed")
+        missing = [k for k in self.columns if k not in values]
+        missing += [k for k in self.encoders if k not in images]
+        if missing:
+            raise DatasetError(f"frame {self.frames} is missing {', '.join(missing)}")
+        for key, col in self.columns.items():
+            v = np.asarray(values[key], np.float32).reshape(-1)
+            if v.shape != (self.writer.vector_size[key],):
+                raise DatasetError(
+                    f"{key}: shape {v.shape}, expected ({self.writer.vector_size[key]},)"
+                )
+            col.append(v)
+        for key, enc in self.encoders.items():
+            enc.add(images[key])
+
+    def add_event(self, kind: str, detail: str = "") -> None:
+        self.events.append(Event(time.monotonic() - self.started, kind, detail))
+
+    @property
+    def dropped_frames(self) -> int:
+        return sum(e.dropped for e in self.encoders.values())
+
+    def keep(self, success: bool | None = None) -> int:
+        """Finish the episode and make it part of the dataset; returns its index."""
+        if self.done:
+            raise DatasetError(f"episode {self.episode_index} is already closed")
+        self.done = True
+        try:
+            if self.frames == 0:
+                raise DatasetError(f"episode {self.episode_index} has no frames")
+            frames = {key: enc.close() for key, enc in self.encoders.items()}
+            for key, n in frames.items():
+                if n != self.frames:
+                    raise DatasetError(
+                        f"{key}: {n} video frames for {self.frames} data rows "
+                        f"({self.encoders[key].dropped} dropped: the encoder was stuck)"
+                    )
+            return self.writer._commit(self, success)
+        except BaseException:
+            shutil.rmtree(self.staging, ignore_errors=True)
+            raise
+
+    def discard(self) -> None:
+        """Throw the take away: nothing of it stays in data, videos or meta."""
+        if self.done:
+            return
+        self.done = True
+        for enc in self.encoders.values():
+            with contextlib.suppress(Exception):  # a broken take is being thrown away anyway
+                enc.close()
+        shutil.rmtree(self.staging, ignore_errors=True)
+        self.writer._active = None
+
+
+class DatasetWriter:
+    def __init__(
+        self,
+        root: str | Path,
+        *,
+        fps: int,
+        vectors: tuple[VectorFeature, ...],
+        videos: tuple[VideoFeature, ...],
+        robot_type: str = "flyinghand_uam",
+        codec: str = "h264",
+    ) -> None:
+        self.root = Path(root)
+        self.fps, self.codec = fps, codec
+        self.vectors, self.videos = vectors, videos
+        self.vector_size = {v.key: len(v.names) for v in vectors}
+        self.features = features_schema(vectors, videos, fps, codec)
+        self.robot_type = robot_type
+        self._active: EpisodeRecorder | None = None
+        if (self.root / INFO_PATH).exists():
+            self._reopen()
+        else:
+            self.root.mkdir(parents=True, exist_ok=True)
+            self.episodes: list[dict] = []
+            self.tasks: list[str] = []
+            self._write_meta()
+
+    # --- opening ---------------------------------------------------------------------------
+    def _reopen(self) -> None:
+        info = read_info(self.root)
+        if info.get("fps") != self.fps or info.get("features") != self.features:
+            raise DatasetError(
+                f"{self.root} holds a dataset with other features or fps "
+                f"(fps {info.get('fps')}); record into a new directory"
+            )
+        ep_path = self.root / EPISODES_PATH
+        self.episodes = pq.read_table(ep_path).to_pylist() if ep_path.exists() else []
+        tasks_path = self.root / TASKS_PATH
+        self.tasks = (
+            pq.read_table(tasks_path).column("task").to_pylist() if tasks_path.exists() else []
+        )
+        # What a crash can leave: a staged episode, files no episode row refers to, an
+        # info.json one episode behind the table. None of it is part of the dataset.
+        shutil.rmtree(self.root / STAGING, ignore_errors=True)
+        n = len(self.episodes)
+        for path in list((self.root / "data").rglob("*.parquet")) + list(
+            (self.root / "videos").rglob("*.mp4")
+        ):
+            chunk, file = int(path.parent.name.split("-")[1]), int(path.stem.split("-")[1])
+            if chunk * CHUNKS_SIZE + file >= n:
+                path.unlink()
+        for tmp in self.root.rglob("*.tmp"):
+            tmp.unlink()
+        self._write_meta()
+
+    # --- recording -------------------------------------------------------------------------
+    @property
+    def total_episodes(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def total_frames(self) -> int:
+        return sum(e["length"] for e in self.episodes)
+
+    def start_episode(self, task: str) -> EpisodeRecorder:
+        if self._active is not None and not self._active.done:
+            raise DatasetError(
+                f"episode {self._active.episode_index} is still recording: keep or discard it"
+            )
+        index = len(self.episodes)
+        staging = self.root / STAGING / f"episode-{index:06d}"
+        shutil.rmtree(staging, ignore_errors=True)
+        encoders = {
+            c.key: VideoEncoder(staging / f"{c.key}.mp4", c.width, c.height, self.fps, self.codec)
+            for c in self.videos
+        }
+        self._active = EpisodeRecorder(
+            self, index, task, staging, encoders, {v.key: [] for v in self.vectors}
+        )
+        return self._active
+
+    def _commit(self, ep: EpisodeRecorder, success: bool | None) -> int:
+        index, n = ep.episode_index, ep.frames
+        if ep.task not in self.tasks:
+            self.tasks.append(ep.task)
+        task_index = self.tasks.index(ep.task)
+        start = self.total_frames
+        frame_index = np.arange(n, dtype=np.int64)
+        data = {
+            key: pa.FixedSizeListArray.from_arrays(
+                pa.array(np.stack(col).reshape(-1), pa.float32()), self.vector_size[key]
+            )
+            for key, col in ep.columns.items()
+        }
+        data |= {
+            "timestamp": pa.array((frame_index / self.fps).astype(np.float32)),
+            "frame_index": pa.array(frame_index),
+            "episode_index": pa.array(np.full(n, index, np.int64)),
+            "index": pa.array(start + frame_index),
+            "task_index": pa.array(np.full(n, task_index, np.int64)),
+        }
+        staged = ep.staging / "data.parquet"
+        pq.write_table(pa.table(data), staged)
+        loc = episode_location(index)
+        row: dict = {
+            "episode_index": index,
+            "tasks": [ep.task],
+            "length": n,
+            "data/chunk_index": loc["chunk_index"],
+            "data/file_index": loc["file_index"],
+            "dataset_from_index": start,
+            "dataset_to_index": start + n,
+            "success": success,
+            "events": json.dumps([e.__dict__ for e in ep.events]),
+            "meta/episodes/chunk_index": 0,
+            "meta/episodes/file_index": 0,
+        }
+        for c in self.videos:
+            row[f"videos/{c.key}/chunk_index"] = loc["chunk_index"]
+            row[f"videos/{c.key}/file_index"] = loc["file_index"]
+            row[f"videos/{c.key}/from_timestamp"] = 0.0
+            row[f"videos/{c.key}/to_timestamp"] = n / self.fps
+        for key, col in ep.columns.items():
+            for stat, value in vector_stats(np.stack(col)).items():
+                row[f"stats/{key}/{stat}"] = value
+        # Files first, the episodes table last: until the table names the episode, its files
+        # are orphans that a reopen removes.
+        target = data_path(self.root, index)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        staged.replace(target)
+        for c in self.videos:
+            dst = video_path(self.root, c.key, index)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            (ep.staging / f"{c.key}.mp4").replace(dst)
+        shutil.rmtree(ep.staging, ignore_errors=True)
+        self.episodes.append(row)
+        self._write_meta()
+        self._active = None
+        return index
+
+    # --- meta ------------------------------------------------------------------------------
+    def _write_meta(self) -> None:
+        if self.episodes:
+            _write_parquet_atomic(pa.Table.from_pylist(self.episodes), self.root / EPISODES_PATH)
+        if self.tasks:
+            _write_parquet_atomic(
+                pa.table({"task": self.tasks, "task_index": list(range(len(self.tasks)))}),
+                self.root / TASKS_PATH,
+            )
+        n = len(self.episodes)
+        info = {
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": self.robot_type,
+            "total_episodes": n,
+            "total_frames": self.total_frames,
+            "total_tasks": len(self.tasks),
+            "chunks_size": CHUNKS_SIZE,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 200,
+            "fps": self.fps,
+            "splits": {"train": f"0:{n}"},
+            "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH,
+            "features": self.features,
+        }
+        write_json_atomic(self.root / INFO_PATH, info)
+        stats = {
+            v.key: merge_stats(
+                [
+                    {s: e[f"stats/{v.key}/{s}"] for s in ("min", "max", "mean", "std", "count")}
+                    for e in self.episodes
+                ]
+            )
+            for v in self.vectors
+            if self.episodes
+        }
+        write_json_atomic(self.root / STATS_PATH, stats)

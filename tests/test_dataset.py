@@ -1,0 +1,168 @@
+"""LeRobotDataset v3.0 recording: round trip, discard/re-record, crash safety, the checker."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from flyinghand.groundstation.dataset.check import check_dataset, dataset_info
+from flyinghand.groundstation.dataset.layout import (
+    DatasetError,
+    VectorFeature,
+    VideoFeature,
+    data_path,
+    video_path,
+)
+from flyinghand.groundstation.dataset.stats import merge_stats, vector_stats
+from flyinghand.groundstation.dataset.video import read_frames
+from flyinghand.groundstation.dataset.writer import DatasetWriter
+
+VECS = (
+    VectorFeature("action", ("x", "y", "z", "qw", "qx", "qy", "qz", "gripper")),
+    VectorFeature("observation.state", ("x", "y", "z", "qw", "qx", "qy", "qz")),
+)
+CAMS = (
+    VideoFeature("observation.images.base", 48, 64),
+    VideoFeature("observation.images.ee", 48, 64),
+)
+
+
+def frame_values(ep: int, i: int) -> dict[str, np.ndarray]:
+    return {
+        "action": np.arange(8, dtype=np.float32) + 100 * ep + 0.01 * i,
+        "observation.state": np.full(7, ep - 0.5 * i, np.float32),
+    }
+
+
+def image(ep: int, i: int) -> np.ndarray:
+    """A flat colour that encodes (episode, frame): survives lossy video coding."""
+    return np.full((48, 64, 3), (40 * ep % 250, (5 * i) % 250, 128), np.uint8)
+
+
+def record(root, ep: int, n: int, task="peg_in_hole", success=True, writer=None):
+    w = writer or DatasetWriter(root, fps=50, vectors=VECS, videos=CAMS)
+    rec = w.start_episode(task)
+    for i in range(n):
+        rec.add_frame(frame_values(ep, i), {c.key: image(ep, i) for c in CAMS})
+    return w, rec.keep(success=success)
+
+
+def test_round_trip(tmp_path):
+    w, first = record(tmp_path, 0, 30)
+    _, second = record(tmp_path, 1, 20, task="rotate_valve", writer=w)
+    assert (first, second) == (0, 1)
+    assert check_dataset(tmp_path) == []
+    info = dataset_info(tmp_path)
+    assert (info["episodes"], info["frames"], info["tasks"]) == (
+        2, 50, ["peg_in_hole", "rotate_valve"],
+    )  # fmt: skip
+    t = pq.read_table(data_path(tmp_path, 1))
+    actions = np.stack(t.column("action").to_numpy(zero_copy_only=False))
+    assert np.allclose(actions, [frame_values(1, i)["action"] for i in range(20)])
+    assert t.column("index").to_pylist() == list(range(30, 50))
+    assert set(t.column("task_index").to_pylist()) == {1}
+    for cam in CAMS:
+        frames = read_frames(video_path(tmp_path, cam.key, 1))
+        assert len(frames) == 20
+        for i, f in enumerate(frames):
+            assert np.abs(f.mean(axis=(0, 1)) - image(1, i)[0, 0]).max() < 6, (cam.key, i)
+
+
+def test_discard_and_rerecord_leave_no_trace(tmp_path):
+    w, _ = record(tmp_path, 0, 10)
+    bad = w.start_episode("peg_in_hole")
+    for i in range(25):
+        bad.add_frame(frame_values(7, i), {c.key: image(7, i) for c in CAMS})
+    bad.discard()
+    _, index = record(tmp_path, 1, 15, writer=w)
+    assert index == 1  # the discarded take did not use up an episode index
+    assert check_dataset(tmp_path) == []
+    assert dataset_info(tmp_path)["frames"] == 25
+    assert not (tmp_path / ".staging").exists() or not any((tmp_path / ".staging").iterdir())
+    t = pq.read_table(data_path(tmp_path, 1))
+    assert np.allclose(
+        t.column("observation.state").to_pylist()[0], frame_values(1, 0)["observation.state"]
+    )
+    for cam in CAMS:
+        frames = read_frames(video_path(tmp_path, cam.key, 1))
+        assert len(frames) == 15
+        assert all(abs(float(f[..., 0].mean()) - image(1, 0)[0, 0, 0]) < 6 for f in frames)
+
+
+def test_sigkill_mid_episode_keeps_earlier_episodes_and_reopens(tmp_path):
+    root = tmp_path / "ds"
+    proc = subprocess.Popen(
+        [sys.executable, str(Path(__file__).with_name("dataset_recorder_proc.py")), str(root)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).parent)},
+    )
+    try:
+        assert proc.stdout.readline().strip() == "recording"
+        time.sleep(0.5)  # mid-episode: frames staged, encoders running
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    assert (root / ".staging").exists()  # the killed episode's leftovers
+    assert dataset_info(root)["episodes"] == 2
+    assert check_dataset(root) == []
+    _, index = record(root, 2, 12)  # reopens, cleans up, appends
+    assert index == 2
+    assert check_dataset(root) == []
+    assert dataset_info(root)["frames"] == 40 + 40 + 12
+    assert not any((root / ".staging").iterdir())
+
+
+def test_reopen_refuses_other_features(tmp_path):
+    record(tmp_path, 0, 5)
+    with pytest.raises(DatasetError, match="other features or fps"):
+        DatasetWriter(tmp_path, fps=30, vectors=VECS, videos=CAMS)
+
+
+def test_check_names_each_inconsistency(tmp_path):
+    record(tmp_path, 0, 20)
+    record(tmp_path, 1, 20, writer=DatasetWriter(tmp_path, fps=50, vectors=VECS, videos=CAMS))
+    # A video cut short, and a data file with a row missing.
+    v = video_path(tmp_path, CAMS[1].key, 0)
+    v.write_bytes(v.read_bytes()[: len(v.read_bytes()) // 3])
+    d = data_path(tmp_path, 1)
+    pq.write_table(pq.read_table(d).slice(0, 19), d)
+    problems = check_dataset(tmp_path)
+    assert any(
+        p.startswith("videos/observation.images.ee/chunk-000/file-000.mp4") for p in problems
+    )
+    assert any("file-001.parquet: 19 rows, episode 1 has length 20" in p for p in problems)
+    os.remove(video_path(tmp_path, CAMS[0].key, 1))
+    assert any(
+        "missing (episode 1, camera observation.images.base)" in p for p in check_dataset(tmp_path)
+    )
+    with pytest.raises(DatasetError, match="meta/info.json is missing"):
+        check_dataset(tmp_path / "nowhere")
+
+
+def test_merged_stats_equal_stats_of_the_concatenation():
+    rng = np.random.default_rng(0)
+    parts = [rng.normal(i, 1 + i, size=(10 + 7 * i, 3)) for i in range(4)]
+    merged = merge_stats([vector_stats(p) for p in parts])
+    whole = vector_stats(np.concatenate(parts))
+    for k in ("min", "max", "mean", "std", "count"):
+        assert np.allclose(merged[k], whole[k]), k
+
+
+def test_dataset_cli(tmp_path):
+    record(tmp_path, 0, 10)
+    cli = [sys.executable, "-m", "flyinghand.groundstation.cli", "dataset"]
+    r = subprocess.run([*cli, "check", str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode == 0 and "ok: 1 episodes, 10 frames" in r.stdout
+    r = subprocess.run([*cli, "info", str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode == 0 and "peg_in_hole" in r.stdout
+    os.remove(data_path(tmp_path, 0))
+    r = subprocess.run([*cli, "check", str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode == 1 and "file-000.parquet: missing (episode 0)" in r.stdout
+    r = subprocess.run([*cli, "check", str(tmp_path / "x")], capture_output=True, text=True)
+    assert r.returncode == 2 and "is not a LeRobot dataset" in r.stderr
