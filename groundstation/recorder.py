@@ -1,0 +1,212 @@
+"""Episode recording on the ground: samples the link at 50 Hz into a LeRobotDataset.
+
+Each row: the **action** is the EE target + gripper the pilot commanded (never the measured
+pose: a policy trained on measured poses learns to sit still); **observation.state** is the
+measured EE pose and gripper, plus both camera images (the newest frame at the sample instant,
+held until the next one arrives: 30 Hz cameras in a 50 Hz dataset). Extra columns: base pose,
+joint angles, MPC solve time and status, L1 estimates, link latency, mode. Events (mode changes,
+rejections, e-stop, take-over) are stored with the episode.
+
+The sampler runs in its own thread; the video encoders in theirs (``dataset.video``), so
+recording never waits on a codec and never touches the onboard loop.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from flyinghand.groundstation.dataset.layout import DatasetError, VectorFeature, VideoFeature
+from flyinghand.groundstation.dataset.writer import DatasetWriter, EpisodeRecorder
+from flyinghand.groundstation.link import VehicleLink
+from flyinghand.shared import messages as msg
+from flyinghand.shared.messages import Mode
+
+FPS = 50
+POSE = ("x", "y", "z", "qw", "qx", "qy", "qz")
+MODES = tuple(Mode)
+VECTORS = (
+    VectorFeature("action", (*POSE, "gripper")),
+    VectorFeature("observation.state", (*POSE, "gripper")),
+    VectorFeature("observation.base_pose", POSE),
+    VectorFeature("observation.joints", ("theta1", "theta2", "theta3", "theta4")),
+    VectorFeature("mpc.solve_ms", ("solve_ms",)),
+    VectorFeature("mpc.ok", ("ok",)),
+    VectorFeature("l1.wrench", ("fx", "fy", "fz", "tx", "ty", "tz")),
+    VectorFeature("link.latency_ms", ("latency_ms",)),
+    VectorFeature("mode", ("mode_index",)),
+)
+"""``mode`` holds the index into ``MODES``; ``link.latency_ms`` is NaN until measured."""
+
+
+def camera_features(cameras: dict[str, tuple[int, int]]) -> tuple[VideoFeature, ...]:
+    """Video features for cameras given as name -> (height, width)."""
+    return tuple(VideoFeature(f"observation.images.{n}", h, w) for n, (h, w) in cameras.items())
+
+
+@dataclass(frozen=True)
+class Command:
+    """What the pilot commands now: the action column."""
+
+    ee_pos: tuple[float, float, float]
+    ee_quat: tuple[float, float, float, float]
+    gripper: float
+
+
+class RecorderError(RuntimeError):
+    pass
+
+
+class EpisodeRecording:
+    """Controls for one recording session: start, keep, discard, re-record, mark."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        link: VehicleLink,
+        command: Callable[[], Command | None],
+        cameras: dict[str, tuple[int, int]],
+        *,
+        codec: str = "h264",
+    ) -> None:
+        self.link = link
+        self.command = command
+        self.cameras = tuple(cameras)
+        self.writer = DatasetWriter(
+            root, fps=FPS, vectors=VECTORS, videos=camera_features(cameras), codec=codec
+        )
+        self.episode: EpisodeRecorder | None = None
+        self.success: bool | None = None
+        self.late_samples = 0
+        """Samples taken more than one period late (the sampler was starved)."""
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._status_seen = 0
+        self._lock = threading.Lock()
+
+    @property
+    def recording(self) -> bool:
+        return self.episode is not None
+
+    def start(self, task: str) -> int:
+        """Start recording an episode of ``task``; returns its episode index."""
+        with self._lock:
+            if self.episode is not None:
+                raise RecorderError("already recording: keep or discard the episode first")
+            if self._sample() is None:
+                raise RecorderError("nothing to record yet: no vehicle state, target or images")
+            self.episode = self.writer.start_episode(task)
+            self.success = None
+            self._status_seen = self.link.status_total
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+            self._thread.start()
+            return self.episode.episode_index
+
+    def mark(self, success: bool) -> None:
+        self.success = success
+        if self.episode is not None:
+            self.episode.add_event("marked", "success" if success else "failure")
+
+    def event(self, kind: str, detail: str = "") -> None:
+        if self.episode is not None:
+            self.episode.add_event(kind, detail)
+
+    def keep(self) -> int:
+        """Stop and make the episode part of the dataset; returns its index."""
+        ep = self._halt()
+        return ep.keep(success=self.success)
+
+    def discard(self) -> None:
+        self._halt().discard()
+
+    def rerecord(self, task: str) -> int:
+        """Throw the current take away and start the same episode again."""
+        if self.episode is not None:
+            self.discard()
+        return self.start(task)
+
+    def close(self) -> None:
+        """Stop; an unfinished episode is discarded (it was never part of the dataset)."""
+        if self.episode is not None:
+            self.discard()
+
+    def _halt(self) -> EpisodeRecorder:
+        with self._lock:
+            ep = self.episode
+            if ep is None:
+                raise RecorderError("not recording")
+            self._stop.set()
+            if self._thread is not None:
+                self._thread.join(timeout=5.0)
+            self.episode = None
+            return ep
+
+    # --- sampling --------------------------------------------------------------------------
+    def _sample(self) -> tuple[dict, dict] | None:
+        state = self.link.state.latest
+        cmd = self.command()
+        frames = {n: self.link.cameras.get(n) for n in self.cameras}
+        if not isinstance(state, msg.VehicleState) or cmd is None:
+            return None
+        if any(s is None or not isinstance(s.latest, msg.CameraFrame) for s in frames.values()):
+            return None
+        return self._row(state, cmd)
+
+    def _row(self, state: msg.VehicleState, cmd: Command) -> tuple[dict, dict]:
+        tel = self.link.telemetry.latest
+        tel = tel if isinstance(tel, msg.Telemetry) else None
+        lat = self.link.latency.samples
+        values = {
+            "action": [*cmd.ee_pos, *cmd.ee_quat, cmd.gripper],
+            "observation.state": [*state.ee_pos, *state.ee_quat, state.gripper],
+            "observation.base_pose": [*state.base_pos, *state.base_quat],
+            "observation.joints": list(state.theta),
+            "mpc.solve_ms": [tel.solve_ms if tel else np.nan],
+            "mpc.ok": [float(tel is not None and tel.solver_status in ("", "ok", "success"))],
+            "l1.wrench": list(tel.l1_wrench) if tel else [np.nan] * 6,
+            "link.latency_ms": [lat[-1] if lat else np.nan],
+            "mode": [float(MODES.index(state.mode))],
+        }
+        images = {
+            f"observation.images.{n}": self.link.cameras[n].latest.jpeg  # type: ignore[union-attr]
+            for n in self.cameras
+        }
+        return values, images
+
+    def _run(self) -> None:
+        period = 1.0 / FPS
+        next_t = time.monotonic()
+        ep = self.episode
+        assert ep is not None
+        while not self._stop.is_set():
+            row = self._sample()
+            if row is not None:
+                try:
+                    ep.add_frame(*row)
+                except DatasetError as exc:
+                    ep.add_event("error", str(exc))
+                    return
+            self._log_statuses(ep)
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:
+                self.late_samples += 1
+                next_t = time.monotonic()  # resynchronise rather than burst
+            elif delay > 0:
+                self._stop.wait(delay)
+
+    def _log_statuses(self, ep: EpisodeRecorder) -> None:
+        total, statuses = self.link.status_total, list(self.link.statuses)
+        for st in statuses[len(statuses) - min(total - self._status_seen, len(statuses)) :]:
+            if st.code == msg.StatusCode.MODE_CHANGED:
+                ep.add_event("mode", st.reason)
+            elif not st.accepted:
+                ep.add_event("rejected", f"[{st.code}] {st.reason}")
+            elif st.reason.startswith("e-stop"):
+                ep.add_event("estop", st.reason)
+        self._status_seen = total

@@ -1,0 +1,88 @@
+"""Recording episodes from a live link: the onboard service (twin, realtime, cameras at 30 Hz)
+in a child process, the recorder sampling it at 50 Hz over Zenoh on 127.0.0.1."""
+
+import json
+import os
+import socket
+import subprocess
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from flyinghand.groundstation.dataset.check import check_dataset, dataset_info
+from flyinghand.groundstation.dataset.layout import EPISODES_PATH, data_path
+from flyinghand.groundstation.recorder import MODES, Command, EpisodeRecording, RecorderError
+
+
+@pytest.fixture(scope="module")
+def link():
+    from flyinghand.groundstation.link import VehicleLink
+    from flyinghand.shared.transport import TransportConfig
+    from flyinghand.webui.app import onboard_command
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    onboard = subprocess.Popen(
+        onboard_command("--listen", endpoint, "--start", "hover", "--camera-rate", "30"),
+        env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
+    )
+    os.nice(2)  # the sampler and encoders yield to the onboard loop on these two cores
+    link = VehicleLink(TransportConfig(connect=(endpoint,)))
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(link.cameras) < 2:
+            time.sleep(0.1)
+        assert len(link.cameras) == 2, "no camera frames from the onboard service"
+        yield link
+    finally:
+        link.close()
+        onboard.terminate()
+        onboard.wait(timeout=10)
+
+
+COMMAND = Command((0.4, 0.1, 1.1), (1.0, 0.0, 0.0, 0.0), 0.25)
+CAMS = {"base": (480, 640), "ee": (480, 640)}
+
+
+def test_records_commanded_action_measured_state_and_both_cameras(link, tmp_path):
+    rec = EpisodeRecording(tmp_path, link, lambda: COMMAND, CAMS)
+    assert rec.start("rotate_valve") == 0
+    time.sleep(2.0)
+    link.send_mode("estop")  # an event during the episode
+    time.sleep(0.5)
+    assert rec.keep() == 0
+    assert check_dataset(tmp_path) == []
+    info = dataset_info(tmp_path)
+    assert info["cameras"] == ["observation.images.base", "observation.images.ee"]
+    # 2.5 s at 50 Hz, less what a loaded machine lets slip (counted, never silent).
+    assert 100 <= info["frames"] + rec.late_samples <= 130
+    t = pq.read_table(data_path(tmp_path, 0))
+    action = np.stack(t.column("action").to_numpy(zero_copy_only=False))
+    assert np.allclose(action, [*COMMAND.ee_pos, *COMMAND.ee_quat, COMMAND.gripper])
+    state = np.stack(t.column("observation.state").to_numpy(zero_copy_only=False))
+    assert np.ptp(state[:, 2]) > 0 and not np.allclose(state[:, :3], COMMAND.ee_pos, atol=1e-3)
+    modes = [MODES[int(m[0])] for m in t.column("mode").to_pylist()]
+    assert modes[-1] == "ESTOP" and modes[0] != "ESTOP"
+    events = json.loads(pq.read_table(tmp_path / EPISODES_PATH).column("events")[0].as_py())
+    assert any(e["kind"] == "estop" for e in events), events
+
+
+def test_discard_rerecord_and_refusals(link, tmp_path):
+    rec = EpisodeRecording(tmp_path, link, lambda: COMMAND, CAMS)
+    rec.start("pick_and_place")
+    with pytest.raises(RecorderError, match="already recording"):
+        rec.start("pick_and_place")
+    time.sleep(0.5)
+    assert rec.rerecord("pick_and_place") == 0  # the first take is gone, same index
+    time.sleep(0.5)
+    rec.mark(success=False)
+    assert rec.keep() == 0
+    with pytest.raises(RecorderError, match="not recording"):
+        rec.keep()
+    assert dataset_info(tmp_path)["episodes"] == 1
+    assert pq.read_table(tmp_path / EPISODES_PATH).column("success").to_pylist() == [False]
+    nothing = EpisodeRecording(tmp_path / "b", link, lambda: None, CAMS)
+    with pytest.raises(RecorderError, match="nothing to record yet"):
+        nothing.start("pick_and_place")
