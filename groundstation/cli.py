@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from flyinghand.groundstation.dataset.layout import DatasetError
 from flyinghand.groundstation.teleop import HostPadError
 from flyinghand.shared.transport import TransportConfigError
 from flyinghand.shared.vehicle import VehicleParamsError
@@ -174,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
             from flyinghand.onboard.bench.mpc import run_bench_mpc
 
             return run_bench_mpc(args)
-    except (VehicleParamsError, TransportConfigError, HostPadError) as exc:
+    except (VehicleParamsError, TransportConfigError, HostPadError, DatasetError) as exc:
         print(f"flyinghand: error: {exc}", file=sys.stderr)
         return 2
     raise AssertionError(f"unhandled command {args.command}")

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from flyinghand.groundstation.dataset.check import check_dataset, dataset_info
 from flyinghand.groundstation.hostpad import HostGamepad, sdl2
+from flyinghand.groundstation.recorder import EpisodeRecording
 from flyinghand.shared.messages import Mode
 from flyinghand.webui.browser import CHROMIUM, launch_chromium
 
@@ -68,9 +70,24 @@ def flight(tmp_path_factory):
     link = VehicleLink(TransportConfig(connect=(endpoint,)))
     host_pad = HostGamepad()
     host_pad.start()
-    station = GroundStation(
-        link, load_vehicle_params(), token="test-token-123", port=0, host_pad=host_pad
+    stations = []
+    params = load_vehicle_params()
+    recording = EpisodeRecording(
+        tmp_path_factory.mktemp("dataset"),
+        link,
+        lambda: stations[0].command(),
+        {c.name: (c.height, c.width) for c in params.cameras},
     )
+    station = GroundStation(
+        link,
+        params,
+        token="test-token-123",
+        port=0,
+        host_pad=host_pad,
+        recording=recording,
+        task="rotate_valve",
+    )
+    stations.append(station)
     station.start()
     try:
         wait_for(lambda: link.state.latest is not None, 60, "vehicle state")
@@ -184,6 +201,24 @@ def test_cockpit_in_the_browser(flight, browser):
     held = station.jog.pos.copy()
     time.sleep(0.5)
     assert np.allclose(station.jog.pos, held), "kept drifting after the deadman was released"
+    # Recording from the panel, the hotkeys and the pad: start, keep; start, discard.
+    rec = station.recording
+    _button(page, "Start (R)").click()
+    wait_for(lambda: rec.recording, 10, "recording to start")
+    time.sleep(1.5)
+    page.keyboard.press("s")
+    wait_for(lambda: rec.writer.total_episodes == 1, 20, "the episode kept")
+    page.get_by_text("kept episode 0").first.wait_for(timeout=10_000)
+    page.keyboard.press("r")
+    wait_for(lambda: rec.recording, 10, "recording to start from the R key")
+    time.sleep(0.5)
+    page.evaluate("window.__pad.buttons[3] = true")  # Y: discard
+    wait_for(lambda: not rec.recording, 10, "the take discarded from the pad")
+    page.evaluate("window.__pad.buttons[3] = false")
+    assert rec.writer.total_episodes == 1
+    assert check_dataset(rec.writer.root) == []
+    assert 50 <= dataset_info(rec.writer.root)["frames"] <= 120
+
     # A hidden tab sends nothing, so the target freezes even with the deadman held.
     page.evaluate("window.__pad.buttons[5] = true")
     moving = station.jog.pos[2]

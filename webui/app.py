@@ -41,6 +41,13 @@ def add_ground_args(p: argparse.ArgumentParser, *, with_connect: bool = True) ->
         "--token", default=None, help="control token (default: a random one, printed in the URL)"
     )
     p.add_argument(
+        "--record",
+        metavar="DIR",
+        help="record episodes into this LeRobotDataset v3.0 directory (created, or reopened "
+        "and appended to); controls in the panel's Record folder, keys R/S/D",
+    )
+    p.add_argument("--task", default="teleop", help="task name stored with recorded episodes")
+    p.add_argument(
         "--host-gamepad",
         action="store_true",
         help="also read a gamepad plugged into this machine (SDL): it drives the target for the "
@@ -59,6 +66,14 @@ def open_station(args: argparse.Namespace, connect: list[str]):
         host_pad = HostGamepad()  # raises HostPadError, naming SDL's reason
         host_pad.start()
     link = VehicleLink(TransportConfig(connect=tuple(connect)), Keys(args.vehicle_id))
+    recording = None
+    stations: list[GroundStation] = []
+    if args.record:
+        from flyinghand.groundstation.recorder import EpisodeRecording
+
+        cameras = {c.name: (c.height, c.width) for c in params.cameras}
+        # The recorder's action is what the station commands: bound once it exists.
+        recording = EpisodeRecording(args.record, link, lambda: stations[0].command(), cameras)
     station = GroundStation(
         link,
         params,
@@ -66,7 +81,10 @@ def open_station(args: argparse.Namespace, connect: list[str]):
         host=args.host,
         port=args.port,
         host_pad=host_pad,
+        recording=recording,
+        task=args.task,
     )
+    stations.append(station)
     station.start()
     return link, station
 

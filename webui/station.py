@@ -31,6 +31,7 @@ from flyinghand.groundstation.framegate import FrameGate, parse_shown
 from flyinghand.groundstation.hostpad import HostGamepad
 from flyinghand.groundstation.lease import ControlLease, LeaseError
 from flyinghand.groundstation.link import Stream, VehicleLink
+from flyinghand.groundstation.recorder import Command, EpisodeRecording
 from flyinghand.groundstation.telemetry import PLOTS, TelemetryHistory
 from flyinghand.groundstation.teleop import PadState, PressEdge, TargetJog, choose_pad
 from flyinghand.onboard.safety import SafetyConfig
@@ -39,6 +40,7 @@ from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix
 from flyinghand.shared.vehicle import VehicleParams
 from flyinghand.webui.frametag import FrameTagError, tag_jpeg
+from flyinghand.webui.recordpanel import HOTKEYS, RecordControls, RecordPanel
 from flyinghand.webui.scene import VehicleScene
 from viser import _messages as viser_messages
 
@@ -104,9 +106,16 @@ _BROWSER_GLUE = """
       });
     }, true);
   }
-  window.addEventListener("keydown", (e) => {
-    if (e.key === "Escape") send("%(estop)s", true);
-  });
+  window.__fhGlue.keys = %(keys)s;  // key -> button
+  if (!window.__fhKeys) {
+    window.__fhKeys = true;
+    window.addEventListener("keydown", (e) => {
+      const target = e.target && e.target.tagName;
+      if (e.key !== "Escape" && (target === "INPUT" || target === "TEXTAREA")) return;
+      const uuid = window.__fhGlue.keys[e.key.length === 1 ? e.key.toLowerCase() : e.key];
+      if (uuid) send(uuid, true);
+    });
+  }
 })();
 """
 
@@ -130,6 +139,7 @@ class ClientPanel:
     holds: dict[str, HoldConfirm] = field(default_factory=dict)
     pad: PadState | None = None
     pad_estop: PressEdge = field(default_factory=PressEdge)
+    record: RecordControls | None = None
 
 
 class GroundStation:
@@ -144,6 +154,8 @@ class GroundStation:
         safety: SafetyConfig = SafetyConfig(),
         rate_hz: float = 30.0,
         host_pad: HostGamepad | None = None,
+        recording: EpisodeRecording | None = None,
+        task: str = "teleop",
     ) -> None:
         self.link = link
         self.params = params
@@ -154,6 +166,8 @@ class GroundStation:
         """A pad on this host (SDL): drives the target for the controlling browser while that
         browser reports no pad of its own; its e-stop button works whoever has control."""
         self._host_estop = PressEdge()
+        self.recording = recording
+        self.record = None if recording is None else RecordPanel(recording, self.lease, task)
         self.pad_source = "none"
         self.server = viser.ViserServer(host=host, port=port, label="flyinghand ground station")
         self.host, self.port = host, self.server.get_port()
@@ -211,6 +225,8 @@ class GroundStation:
                 t.join(timeout=2.0)
         if self.host_pad is not None:
             self.host_pad.close()
+        if self.recording is not None:
+            self.recording.close()  # an unfinished take is not part of the dataset
         self.server.stop()
 
     # --- per-browser panel -----------------------------------------------------------------
@@ -241,11 +257,15 @@ class GroundStation:
             }
             estop = g.add_button("E-STOP (Esc)", color="red")
             notice = g.add_markdown("")
+        record = None
+        if self.record is not None:
+            record = self.record.add(g, client.client_id, lambda t, b: self._notify(panel, t, b))
         pad_field = g.add_text("gamepad", initial_value="", visible=False)
         panel = ClientPanel(
             client, role, readiness, token, pad_field, estop, notice,
             images, camera_line, frames_fields,
             gates={name: FrameGate() for name in CAMERAS},
+            record=record,
         )  # fmt: skip
         with self._lock:
             self.panels[client.client_id] = panel
@@ -266,6 +286,14 @@ class GroundStation:
             "pad": pad_field._impl.uuid,
             "estop": estop._impl.uuid,
             "frames": json.dumps({n: f._impl.uuid for n, f in frames_fields.items()}),
+            "keys": json.dumps(
+                {"Escape": estop._impl.uuid}
+                | (
+                    {}
+                    if record is None
+                    else {k: record.buttons[a]._impl.uuid for k, a in HOTKEYS.items()}
+                )
+            ),
         }
         client._websock_connection.queue_message(viser_messages.RunJavascriptMessage(glue))
 
@@ -281,10 +309,14 @@ class GroundStation:
         )
 
     def _acquire(self, panel: ClientPanel, *, take_over: bool) -> None:
+        before = self.lease.holder
         try:
             self.lease.acquire(panel.client.client_id, panel.token.value, take_over=take_over)
         except LeaseError as e:
             self._notify(panel, "Control", str(e))
+            return
+        if self.recording is not None and before not in (None, self.lease.holder):
+            self.recording.event("takeover", f"browser {self.lease.holder} from {before}")
 
     def _command(self, panel: ClientPanel, request: msg.ModeRequest) -> None:
         try:
@@ -327,6 +359,19 @@ class GroundStation:
         """Anyone may stop the vehicle: no lease check, sent at once."""
         self.link.send_mode("estop")
         self._log_line(f"sent ESTOP ({why})")
+        if self.recording is not None:
+            self.recording.event("estop_sent", why)
+
+    def command(self) -> Command | None:
+        """The target being commanded now (the recorder's action), None while none is."""
+        if self.lease.holder is None or not self.target_ready:
+            return None
+        with self._lock:
+            return Command(
+                tuple(float(v) for v in self.jog.pos),  # type: ignore[arg-type]
+                tuple(float(v) for v in matrix_to_quat(self.jog.R)),  # type: ignore[arg-type]
+                float(self.jog.gripper),
+            )
 
     def _on_pad(self, panel: ClientPanel) -> None:
         try:
@@ -338,6 +383,13 @@ class GroundStation:
         panel.pad = PadState(axes, buttons, time.monotonic())
         if panel.pad_estop.pressed(self.jog.estop_pressed(panel.pad)):
             self._estop(f"gamepad of browser {panel.client.client_id}")
+        if self.record is not None and panel.record is not None:
+            self.record.on_pad(
+                panel.record,
+                panel.client.client_id,
+                panel.pad,
+                lambda t, b: self._notify(panel, t, b),
+            )
 
     def _on_frame_shown(self, panel: ClientPanel, field: str) -> None:
         try:
@@ -447,6 +499,8 @@ class GroundStation:
             p.role.content = "**you have control**" if ctrl else "watch-only (e-stop works)"
             why = arm_readiness(state, age, ctrl)
             p.readiness.content = "ready to arm" if why is None else f"not ready: {why}"
+            if self.record is not None and p.record is not None:
+                self.record.show(p.record)
 
     def _show_cameras(self, now: float) -> None:
         parts = []
