@@ -87,6 +87,7 @@ class EpisodeRecording:
         self._thread: threading.Thread | None = None
         self._status_seen = 0
         self._lock = threading.Lock()
+        self._finishing: threading.Thread | None = None
 
     @property
     def recording(self) -> bool:
@@ -97,6 +98,8 @@ class EpisodeRecording:
         with self._lock:
             if self.episode is not None:
                 raise RecorderError("already recording: keep or discard the episode first")
+            if self._finishing is not None:
+                raise RecorderError("still saving the last episode: try again in a moment")
             if self._sample() is None:
                 raise RecorderError("nothing to record yet: no vehicle state, target or images")
             self.episode = self.writer.start_episode(task)
@@ -121,6 +124,30 @@ class EpisodeRecording:
         ep = self._halt()
         return ep.keep(success=self.success)
 
+    def keep_in_background(self, done: Callable[[int | None, str], None]) -> int:
+        """Stop now; finish encoding and commit in a thread (UI callbacks must not wait on a
+        codec: an e-stop could be queued behind them). ``done(index or None, message)`` runs
+        when it is finished. Returns the episode's index."""
+        ep = self._halt()
+        success = self.success
+
+        def finish() -> None:
+            try:
+                done(ep.keep(success=success), "")
+            except DatasetError as exc:
+                done(None, str(exc))
+            finally:
+                self._finishing = None
+
+        self._finishing = threading.Thread(target=finish, name="recorder-keep", daemon=True)
+        self._finishing.start()
+        return ep.episode_index
+
+    def wait_finished(self, timeout: float = 60.0) -> None:
+        t = self._finishing
+        if t is not None:
+            t.join(timeout)
+
     def discard(self) -> None:
         self._halt().discard()
 
@@ -131,9 +158,11 @@ class EpisodeRecording:
         return self.start(task)
 
     def close(self) -> None:
-        """Stop; an unfinished episode is discarded (it was never part of the dataset)."""
+        """Stop; an unfinished episode is discarded (it was never part of the dataset), one
+        being saved is finished first."""
         if self.episode is not None:
             self.discard()
+        self.wait_finished()
 
     def _halt(self) -> EpisodeRecorder:
         with self._lock:

@@ -60,7 +60,8 @@ class RecordPanel:
                 index = rec.start(self.task)
                 self.last_result = f"recording episode {index}"
             elif action == "keep":
-                self.last_result = f"kept episode {rec.keep()}"
+                index = rec.keep_in_background(self._kept)
+                self.last_result = f"saving episode {index}..."
             elif action == "discard":
                 rec.discard()
                 self.last_result = "discarded the take"
@@ -71,6 +72,9 @@ class RecordPanel:
                 self.last_result = f"marked {action}"
         except (LeaseError, RecorderError) as e:
             notify("Recording", str(e))
+
+    def _kept(self, index: int | None, error: str) -> None:
+        self.last_result = f"kept episode {index}" if index is not None else f"NOT kept: {error}"
 
     def on_pad(self, controls: RecordControls, client_id: int, pad: PadState, notify) -> None:
         def pressed(i: int) -> bool:

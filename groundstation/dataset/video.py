@@ -8,6 +8,7 @@ timestamp is exactly ``n / fps``, as LeRobot's format requires.
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 from pathlib import Path
@@ -70,6 +71,15 @@ class VideoEncoder:
                 self.frames += 1
         except Exception as exc:  # surfaced on the next add() or close()
             self._error = exc
+
+    def abort(self) -> None:
+        """Stop now, dropping queued frames (the take is being thrown away)."""
+        with contextlib.suppress(queue.Empty):
+            while True:
+                self._queue.get_nowait()
+        self._queue.put(None)
+        self._thread.join()
+        self._container.close()
 
     def close(self) -> int:
         """Flush and close; returns the frames written."""

@@ -129,7 +129,7 @@ class EpisodeRecorder:
         self.done = True
         for enc in self.encoders.values():
             with contextlib.suppress(Exception):  # a broken take is being thrown away anyway
-                enc.close()
+                enc.abort()
         shutil.rmtree(self.staging, ignore_errors=True)
         self.writer._active = None
 
