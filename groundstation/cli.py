@@ -95,6 +95,17 @@ def _parser() -> argparse.ArgumentParser:
         choices=["full", "wo_l1", "wo_mpc", "slow_arm"],
         help="subset of controllers (default: all)",
     )
+    recb = bench_sub.add_parser(
+        "recording",
+        help="record simulated flight (50 Hz, 2 cameras) and count lost frames",
+        description="Record simulated flight at 50 Hz with both 640x480 cameras at 30 Hz "
+        "into consecutive episodes; report lost frames, onboard loop period during recording, "
+        "CPU use and MB per minute.",
+    )
+    recb.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    recb.add_argument("--seconds", type=float, default=600.0, help="recorded time (s)")
+    recb.add_argument("--episode-seconds", type=float, default=12.0, help="episode length (s)")
+    recb.add_argument("--out", metavar="DIR", help="where to write the dataset (default: tmp)")
     lat = bench_sub.add_parser(
         "latency",
         help="gizmo -> onboard latency and camera capture -> browser latency",
@@ -167,6 +178,10 @@ def main(argv: list[str] | None = None) -> int:
             from flyinghand.onboard.bench.tracking import run_bench_tracking
 
             return run_bench_tracking(args)
+        if args.command == "bench" and args.bench == "recording":
+            from flyinghand.groundstation.dataset.bench import run_bench_recording
+
+            return run_bench_recording(args)
         if args.command == "bench" and args.bench == "latency":
             from flyinghand.webui.bench import run_bench_latency
 

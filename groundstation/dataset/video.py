@@ -9,6 +9,7 @@ timestamp is exactly ``n / fps``, as LeRobot's format requires.
 from __future__ import annotations
 
 import contextlib
+import os
 import queue
 import threading
 from pathlib import Path
@@ -17,9 +18,19 @@ import av
 import cv2
 import numpy as np
 
-ENCODERS = {"h264": ("libx264", {"preset": "ultrafast", "crf": "23"}), "av1": ("libsvtav1", {})}
-"""info.json codec name -> (FFmpeg encoder, options). h264 by default: it keeps up on two
-cores; LeRobot reads both."""
+ENCODERS = {
+    "h264": (
+        "libx264",
+        {"preset": "ultrafast", "tune": "zerolatency", "crf": "23", "threads": "1"},
+    ),
+    "av1": ("libsvtav1", {}),
+}
+"""info.json codec name -> (FFmpeg encoder, options). h264 by default: the only one that keeps
+up on two cores beside the onboard loop (one thread per camera, no lookahead); LeRobot reads
+both."""
+ENCODER_NICE = 10
+"""Encoder threads run at this niceness (Linux: per thread): a lagging encoder only makes the
+recorder wait, a starved control loop would fly worse."""
 
 
 class VideoError(RuntimeError):
@@ -60,9 +71,18 @@ class VideoEncoder:
         return True
 
     def _run(self) -> None:
+        with contextlib.suppress(OSError):  # not Linux, or not allowed: run at normal priority
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), ENCODER_NICE)
+        last: tuple[bytes | None, np.ndarray | None] = (None, None)
         try:
             while (item := self._queue.get()) is not None:
-                rgb = item if isinstance(item, np.ndarray) else _decode_jpeg(item)
+                if isinstance(item, np.ndarray):
+                    rgb = item
+                elif item is last[0]:
+                    rgb = last[1]  # a 30 Hz camera in a 50 Hz dataset: the same frame again
+                else:
+                    rgb = _decode_jpeg(item)
+                    last = (item, rgb)
                 if rgb.shape[:2] != (self.height, self.width):
                     rgb = cv2.resize(rgb, (self.width, self.height))
                 frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
