@@ -114,3 +114,20 @@ def test_bench_latency_ws_client(tmp_path):
     # Without a page to render, the ground-station path is quick even on two busy cores.
     assert 0 < figures["gizmo_to_onboard_ack_ms_p50"] < 100
     assert not any(k.startswith("base_") for k in figures)  # no cameras without a browser
+
+
+def test_bench_recording_prints_a_table_and_writes_json(tmp_path):
+    out = tmp_path / "recording.json"
+    r = _run(
+        "bench", "recording", "--seconds", "4", "--episode-seconds", "2",
+        "--out", str(tmp_path), "--json", str(out), timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "| onboard_period_ms_p50" in r.stdout
+    figures = json.loads(out.read_text())
+    assert figures["episodes"] >= 2 and figures["encoder_dropped_frames"] == 0
+    # The rows recorded cover the recording time at 50 Hz, less keep time and late samples.
+    assert 0.3 * figures["frames_expected_at_50hz"] <= figures["frames"]
+    assert figures["frames"] <= figures["frames_expected_at_50hz"] + 5
+    assert figures["mb_per_minute"] > 0
+    assert (tmp_path / "dataset" / "meta" / "info.json").exists()

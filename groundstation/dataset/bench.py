@@ -69,6 +69,7 @@ def run_bench_recording(args: argparse.Namespace) -> int:
     target: list[Command] = []
     periods: list[float] = []
     overruns: list[int] = []
+    holds: list[float] = []
 
     def stream() -> None:  # the pilot: a 0.15 m circle in 12 s around the hover EE position
         while not stop.wait(1 / 30):
@@ -82,6 +83,11 @@ def run_bench_recording(args: argparse.Namespace) -> int:
             p = c + 0.15 * np.array([math.cos(a) - 1.0, math.sin(a), 0.0])
             target[1:] = [Command(tuple(p), (1.0, 0.0, 0.0, 0.0), 0.5 + 0.5 * math.sin(a))]
             link.send_target(tuple(p), gripper=target[-1].gripper)
+            if state.mode == Mode.HOLD and recording_on.is_set():
+                # This process was starved long enough for the onboard failsafe to hold:
+                # resume, as an operator would, and count it.
+                holds.append(time.monotonic())
+                link.send_mode("track")
             tel = link.telemetry.latest
             if isinstance(tel, msg.Telemetry) and recording_on.is_set():
                 periods.append(tel.period_ms)
@@ -137,6 +143,7 @@ def run_bench_recording(args: argparse.Namespace) -> int:
         "encoder_dropped_frames": 0,  # a drop fails keep() and the check above
         **percentiles(periods, "onboard_period", "ms"),
         "onboard_overruns_during_recording": (overruns[-1] - overruns[0]) if overruns else 0,
+        "failsafe_holds": len({round(t) for t in holds}),
         "onboard_cpu_percent": 100 * (cpu1[0] - cpu0[0]) / wall,
         "ground_cpu_percent": 100 * (cpu1[1] - cpu0[1]) / wall,
         "mb_per_minute": info["size_mb"] / (wall / 60),
