@@ -105,8 +105,10 @@ class EpisodeRecording:
             self.episode = self.writer.start_episode(task)
             self.success = None
             self._status_seen = self.link.status_total
-            self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+            self._stop = threading.Event()  # per episode: an old sampler never revives
+            self._thread = threading.Thread(
+                target=self._run, args=(self.episode, self._stop), name="recorder", daemon=True
+            )
             self._thread.start()
             return self.episode.episode_index
 
@@ -128,11 +130,14 @@ class EpisodeRecording:
         """Stop now; finish encoding and commit in a thread (UI callbacks must not wait on a
         codec: an e-stop could be queued behind them). ``done(index or None, message)`` runs
         when it is finished. Returns the episode's index."""
-        ep = self._halt()
-        success = self.success
+        with self._lock:
+            ep, sampler = self._detach()
+            success = self.success
 
         def finish() -> None:
             try:
+                if sampler is not None:
+                    sampler.join()  # it may be waiting on a full encoder queue
                 done(ep.keep(success=success), "")
             except DatasetError as exc:
                 done(None, str(exc))
@@ -149,7 +154,11 @@ class EpisodeRecording:
             t.join(timeout)
 
     def discard(self) -> None:
-        self._halt().discard()
+        with self._lock:
+            ep, sampler = self._detach()
+        ep.discard()  # aborting the encoders first frees a sampler blocked on a full queue
+        if sampler is not None:
+            sampler.join(timeout=5.0)
 
     def rerecord(self, task: str) -> int:
         """Throw the current take away and start the same episode again."""
@@ -164,16 +173,21 @@ class EpisodeRecording:
             self.discard()
         self.wait_finished()
 
+    def _detach(self) -> tuple[EpisodeRecorder, threading.Thread | None]:
+        """Stop sampling (without waiting) and hand over the episode; call with the lock."""
+        ep = self.episode
+        if ep is None:
+            raise RecorderError("not recording")
+        self._stop.set()
+        self.episode = None
+        return ep, self._thread
+
     def _halt(self) -> EpisodeRecorder:
         with self._lock:
-            ep = self.episode
-            if ep is None:
-                raise RecorderError("not recording")
-            self._stop.set()
-            if self._thread is not None:
-                self._thread.join(timeout=5.0)
-            self.episode = None
-            return ep
+            ep, sampler = self._detach()
+        if sampler is not None:
+            sampler.join()
+        return ep
 
     # --- sampling --------------------------------------------------------------------------
     def _sample(self) -> tuple[dict, dict] | None:
@@ -207,12 +221,10 @@ class EpisodeRecording:
         }
         return values, images
 
-    def _run(self) -> None:
+    def _run(self, ep: EpisodeRecorder, stop: threading.Event) -> None:
         period = 1.0 / FPS
         next_t = time.monotonic()
-        ep = self.episode
-        assert ep is not None
-        while not self._stop.is_set():
+        while not stop.is_set():
             row = self._sample()
             if row is not None:
                 try:
@@ -227,7 +239,7 @@ class EpisodeRecording:
                 self.late_samples += 1
                 next_t = time.monotonic()  # resynchronise rather than burst
             elif delay > 0:
-                self._stop.wait(delay)
+                stop.wait(delay)
 
     def _log_statuses(self, ep: EpisodeRecorder) -> None:
         total, statuses = self.link.status_total, list(self.link.statuses)

@@ -47,7 +47,7 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
 
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
-    """Onboard (twin, hovering, cameras at 30 Hz) in a child process + the ground station."""
+    """Onboard (twin, hovering, cameras at 10 Hz) in a child process + the ground station."""
     from flyinghand.groundstation.link import VehicleLink
     from flyinghand.shared.transport import TransportConfig
     from flyinghand.shared.vehicle import load_vehicle_params
@@ -59,7 +59,9 @@ def flight(tmp_path_factory):
         port = s.getsockname()[1]
     endpoint = f"tcp/127.0.0.1:{port}"
     onboard = subprocess.Popen(
-        onboard_command("--listen", endpoint, "--start", "hover", "--camera-rate", "30"),
+        # Cameras at 10 Hz: enough to see both feeds update; at 30 Hz the twin's software
+        # renderer alone takes a third of this machine from the page under test.
+        onboard_command("--listen", endpoint, "--start", "hover", "--camera-rate", "10"),
         env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
     )
     # The onboard loop flies a realtime simulation: on these two shared cores it must not lose
@@ -104,7 +106,7 @@ def browser():
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
-        b = launch_chromium(pw)
+        b = launch_chromium(pw, nice=5)
         yield b
         b.close()
 
@@ -117,12 +119,15 @@ def _button(page, label: str):
     return page.get_by_role("button", name=label, exact=True)
 
 
-def test_cockpit_in_the_browser(flight, browser):
+def test_cockpit_in_the_browser(browser, flight):
+    # (browser first: Chromium's start-up burst is over before the twin starts hovering)
     onboard, link, station = flight
     ctx = browser.new_context(viewport={"width": 900, "height": 640})
     ctx.add_init_script(FAKE_PAD)
     page = ctx.new_page()
-    page.goto(station.url)
+    # The 3D view at half resolution (viser's fixedDpr): software WebGL on two shared cores
+    # otherwise starves the page's gamepad polling and hold events.
+    page.goto(station.url + "&fixedDpr=0.5")
     # The token from the URL gives this browser control.
     page.get_by_text("you have control").wait_for(timeout=30_000)
 
@@ -222,7 +227,7 @@ def test_cockpit_in_the_browser(flight, browser):
     # A hidden tab sends nothing, so the target freezes even with the deadman held.
     page.evaluate("window.__pad.buttons[5] = true")
     moving = station.jog.pos[2]
-    wait_for(lambda: station.jog.pos[2] > moving + 0.01, 10, "the pad to move it again")
+    wait_for(lambda: station.jog.pos[2] > moving + 0.01, 20, "the pad to move it again")
     page.evaluate(
         "Object.defineProperty(document, 'hidden', {configurable: true, get: () => true})"
     )

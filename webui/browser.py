@@ -19,18 +19,18 @@ ARGS = (
 )
 
 
-def launch_chromium(playwright, *, nice: int = 5):
+def launch_chromium(playwright, *, nice: int = 15, pin_nice: bool = True):
     """Chromium renders WebGL in software here; niced, it cannot starve the onboard 100 Hz
     loop when both share a small machine (in the field they run on different ones).
 
     Nice alone is not enough as root: Chromium raises its GPU process (the software WebGL
     renderer, most of its CPU) to nice -8, above the onboard loop. Without CAP_SYS_NICE
-    (dropped by util-linux's setpriv) it cannot.
+    (dropped by util-linux's setpriv, ``pin_nice``) it cannot.
     """
     if not Path(CHROMIUM).exists():
         raise FileNotFoundError(f"{CHROMIUM} is missing: apt-get install chromium")
     keep_nice = ""
-    if shutil.which("setpriv"):
+    if pin_nice and shutil.which("setpriv"):
         keep_nice = "setpriv --bounding-set -sys_nice --inh-caps -sys_nice "
     wrapper = Path(tempfile.mkdtemp(prefix="fh-chromium-")) / "chromium"
     wrapper.write_text(f'#!/bin/sh\nexec {keep_nice}nice -n {nice} {CHROMIUM} "$@"\n')
