@@ -82,7 +82,7 @@ class EpisodeRecording:
         self.episode: EpisodeRecorder | None = None
         self.success: bool | None = None
         self.late_samples = 0
-        """Samples taken more than one period late (the sampler was starved)."""
+        """50 Hz slots missed because the sampler was starved (each is a row not recorded)."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._status_seen = 0
@@ -236,7 +236,7 @@ class EpisodeRecording:
             next_t += period
             delay = next_t - time.monotonic()
             if delay < -period:
-                self.late_samples += 1
+                self.late_samples += int(-delay / period)  # the 50 Hz slots that were missed
                 next_t = time.monotonic()  # resynchronise rather than burst
             elif delay > 0:
                 stop.wait(delay)
