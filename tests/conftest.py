@@ -19,6 +19,29 @@ def params() -> VehicleParams:
 
 
 @pytest.fixture
+def vehicle_state():
+    """Factory for a VehicleState at rest at 1 m; keyword arguments override its fields."""
+
+    def make(**fields) -> msg.VehicleState:
+        z3, q = (0.0, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0)
+        rest = {
+            "mode": msg.Mode.DISARMED,
+            "base_pos": z3,
+            "base_quat": q,
+            "base_vel": (0.0,) * 6,
+            "theta": (0.0,) * 4,
+            "ee_pos": z3,
+            "ee_quat": q,
+            "gripper": 0.0,
+            "ee_target_pos": z3,
+            "ee_target_quat": q,
+        }
+        return msg.VehicleState(**(rest | fields))
+
+    return make
+
+
+@pytest.fixture
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

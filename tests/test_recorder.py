@@ -3,8 +3,6 @@ in a child process, the recorder sampling it at 50 Hz over Zenoh on 127.0.0.1.""
 
 import json
 import os
-import socket
-import subprocess
 import time
 
 import numpy as np
@@ -19,27 +17,19 @@ from flyinghand.groundstation.recorder import MODES, Command, EpisodeRecording, 
 def link():
     from flyinghand.groundstation.link import VehicleLink
     from flyinghand.shared.transport import TransportConfig
-    from flyinghand.webui.app import onboard_command
+    from flyinghand.webui.app import onboard_process
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-    onboard = subprocess.Popen(
-        onboard_command("--listen", endpoint, "--start", "hover", "--camera-rate", "30"),
-        env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
-    )
-    os.nice(2)  # the sampler and encoders yield to the onboard loop on these two cores
-    link = VehicleLink(TransportConfig(connect=(endpoint,)))
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(link.cameras) < 2:
-            time.sleep(0.1)
-        assert len(link.cameras) == 2, "no camera frames from the onboard service"
-        yield link
-    finally:
-        link.close()
-        onboard.terminate()
-        onboard.wait(timeout=10)
+    with onboard_process("--start", "hover", "--camera-rate", "30") as (_, endpoint):
+        os.nice(2)  # the sampler and encoders yield to the onboard loop on these two cores
+        link = VehicleLink(TransportConfig(connect=(endpoint,)))
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and len(link.cameras) < 2:
+                time.sleep(0.1)
+            assert len(link.cameras) == 2, "no camera frames from the onboard service"
+            yield link
+        finally:
+            link.close()
 
 
 COMMAND = Command((0.4, 0.1, 1.1), (1.0, 0.0, 0.0, 0.0), 0.25)

@@ -10,24 +10,6 @@ from flyinghand.shared.messages import Mode
 from flyinghand.webui.frametag import FrameTagError, read_tag, tag_jpeg
 
 
-def state(ack_seq: int, ack_stamp: float) -> msg.VehicleState:
-    z3, q = (0.0, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0)
-    return msg.VehicleState(
-        mode=Mode.TRACKING,
-        base_pos=z3,
-        base_quat=q,
-        base_vel=(0.0,) * 6,
-        theta=(0.0,) * 4,
-        ee_pos=z3,
-        ee_quat=q,
-        gripper=0.0,
-        ee_target_pos=z3,
-        ee_target_quat=q,
-        target_ack_seq=ack_seq,
-        target_ack_stamp=ack_stamp,
-    )
-
-
 def telemetry(err_m: float, solve_ms: float, l1=(0.0,) * 6) -> msg.Telemetry:
     return msg.Telemetry(
         controller="mpc",
@@ -45,7 +27,10 @@ def telemetry(err_m: float, solve_ms: float, l1=(0.0,) * 6) -> msg.Telemetry:
     )
 
 
-def test_latency_counts_each_acknowledged_target_once():
+def test_latency_counts_each_acknowledged_target_once(vehicle_state):
+    def state(ack_seq: int, ack_stamp: float) -> msg.VehicleState:
+        return vehicle_state(mode=Mode.TRACKING, target_ack_seq=ack_seq, target_ack_stamp=ack_stamp)
+
     lat = LatencyMonitor()
     assert lat.on_state(state(-1, -1.0), 1.0) is None  # nothing acknowledged yet
     assert lat.on_state(state(3, 1.000), 1.012) == pytest.approx(12.0)

@@ -95,27 +95,12 @@ def test_hold_to_confirm_fires_once_after_a_continuous_hold():
     assert [h.feed(t) for t in times].index(True) == len(times) - 1
 
 
-def test_readiness_names_why_the_vehicle_will_not_arm():
+def test_readiness_names_why_the_vehicle_will_not_arm(vehicle_state):
     from flyinghand.groundstation.cockpit import arm_readiness
-    from flyinghand.shared import messages as msg
     from flyinghand.shared.messages import Mode
 
     def state(mode):
-        z3, q = (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)
-        return msg.VehicleState(
-            seq=0,
-            stamp=0.0,
-            mode=mode,
-            base_pos=z3,
-            base_quat=q,
-            base_vel=(0.0,) * 6,
-            theta=(0.0,) * 4,
-            ee_pos=z3,
-            ee_quat=q,
-            gripper=0.0,
-            ee_target_pos=z3,
-            ee_target_quat=q,
-        )
+        return vehicle_state(mode=mode)
 
     assert "watch-only" in arm_readiness(state(Mode.DISARMED), 0.0, False)
     assert "no state" in arm_readiness(None, None, True)

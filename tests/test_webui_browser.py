@@ -3,10 +3,9 @@ onboard service (twin, realtime) in another process, over Zenoh on 127.0.0.1."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
-import socket
-import subprocess
 import time
 from pathlib import Path
 
@@ -52,21 +51,15 @@ def flight(tmp_path_factory):
     from flyinghand.groundstation.link import VehicleLink
     from flyinghand.shared.transport import TransportConfig
     from flyinghand.shared.vehicle import load_vehicle_params
-    from flyinghand.webui.app import onboard_command
+    from flyinghand.webui.app import onboard_process
     from flyinghand.webui.station import GroundStation
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
-    onboard = subprocess.Popen(
-        # Cameras at 10 Hz: enough to see both feeds update; at 30 Hz the twin's software
-        # renderer alone takes a third of this machine from the page under test.
-        # The baseline controller: this tests the UI, and the MPC's ~1 core on this 2-core VM
-        # sometimes starved the hover into a crash before the test could fly.
-        onboard_command(*ONBOARD_OPTS, "--listen", endpoint),
-        env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
-    )
+    # Cameras at 10 Hz: enough to see both feeds update; at 30 Hz the twin's software renderer
+    # alone takes a third of this machine from the page under test. The baseline controller:
+    # this tests the UI, and the MPC's ~1 core on this 2-core VM sometimes starved the hover
+    # into a crash before the test could fly. (MUJOCO_GL comes from conftest's environment.)
+    processes = contextlib.ExitStack()
+    onboard, endpoint = processes.enter_context(onboard_process(*ONBOARD_OPTS))
     # The onboard loop flies a realtime simulation: on these two shared cores it must not lose
     # the CPU to the ground station, Playwright's driver and Chromium's software WebGL, which
     # all start after this and inherit the lower priority (on a real vehicle they are on
@@ -100,8 +93,7 @@ def flight(tmp_path_factory):
     finally:
         station.close()
         link.close()
-        onboard.terminate()
-        onboard.wait(timeout=10)
+        processes.close()
 
 
 @pytest.fixture(scope="module")

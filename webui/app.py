@@ -8,11 +8,14 @@ own core and its failsafes see a dead ground station exactly as they would in th
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 
 from flyinghand.groundstation.lease import new_token
 from flyinghand.groundstation.link import VehicleLink
@@ -113,6 +116,29 @@ def run_ground(args: argparse.Namespace) -> int:
 def onboard_command(*options: str) -> list[str]:
     """The onboard service as a child process of this Python, with ``options``."""
     return [sys.executable, "-m", "flyinghand.groundstation.cli", "onboard", *options]
+
+
+def free_loopback_endpoint() -> str:
+    """A Zenoh endpoint on a port that is free on 127.0.0.1 now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@contextlib.contextmanager
+def onboard_process(*options: str, quiet: bool = False) -> Iterator[tuple[subprocess.Popen, str]]:
+    """The onboard service as a child process on a free loopback port, for benches and tests:
+    yields (process, endpoint); terminated on exit."""
+    endpoint = free_loopback_endpoint()
+    proc = subprocess.Popen(
+        onboard_command("--listen", endpoint, *options),
+        stdout=subprocess.DEVNULL if quiet else None,
+    )
+    try:
+        yield proc, endpoint
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
 
 
 def run_sim(args: argparse.Namespace) -> int:

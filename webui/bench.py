@@ -25,8 +25,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import socket
-import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -63,30 +61,23 @@ def _sim_session(args: argparse.Namespace) -> Iterator[tuple]:
     from flyinghand.groundstation.link import VehicleLink
     from flyinghand.shared.transport import TransportConfig
     from flyinghand.shared.vehicle import load_vehicle_params
-    from flyinghand.webui.app import onboard_command
+    from flyinghand.webui.app import onboard_process
     from flyinghand.webui.station import GroundStation
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-    opts = ("--listen", endpoint, "--start", "hover", "--camera-rate", "30")
-    onboard = subprocess.Popen(
-        onboard_command(*opts, "--controller", args.controller), stdout=subprocess.DEVNULL
-    )
-    os.nice(5)  # everything below yields to the onboard loop (see tests/test_webui_browser.py)
-    link = VehicleLink(TransportConfig(connect=(endpoint,)))
-    station = GroundStation(
-        link, load_vehicle_params(), token="bench-token-123", port=0, rate_hz=args.ui_rate
-    )
-    station.start()
-    try:
-        _wait(lambda: link.state.latest is not None, 60, "vehicle state")
-        yield link, station
-    finally:
-        station.close()
-        link.close()
-        onboard.terminate()
-        onboard.wait(timeout=10)
+    opts = ("--start", "hover", "--camera-rate", "30", "--controller", args.controller)
+    with onboard_process(*opts, quiet=True) as (_, endpoint):
+        os.nice(5)  # everything below yields to the onboard loop (see test_webui_browser.py)
+        link = VehicleLink(TransportConfig(connect=(endpoint,)))
+        station = GroundStation(
+            link, load_vehicle_params(), token="bench-token-123", port=0, rate_hz=args.ui_rate
+        )
+        station.start()
+        try:
+            _wait(lambda: link.state.latest is not None, 60, "vehicle state")
+            yield link, station
+        finally:
+            station.close()
+            link.close()
 
 
 def _track(link, station) -> None:

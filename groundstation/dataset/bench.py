@@ -12,10 +12,9 @@ long keeping an episode takes.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
-import socket
-import subprocess
 import tempfile
 import threading
 import time
@@ -52,16 +51,13 @@ def run_bench_recording(args: argparse.Namespace) -> int:
     from flyinghand.shared import messages as msg
     from flyinghand.shared.transport import TransportConfig
     from flyinghand.shared.vehicle import load_vehicle_params
-    from flyinghand.webui.app import onboard_command
+    from flyinghand.webui.app import onboard_process
 
     params = load_vehicle_params()
     out = Path(args.out or tempfile.mkdtemp(prefix="fh-bench-recording-")) / "dataset"
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-    onboard = subprocess.Popen(
-        onboard_command("--listen", endpoint, "--start", "hover", "--camera-rate", "30"),
-        stdout=subprocess.DEVNULL,
+    processes = contextlib.ExitStack()  # the onboard service ends with this function
+    onboard, endpoint = processes.enter_context(
+        onboard_process("--start", "hover", "--camera-rate", "30", quiet=True)
     )
     os.nice(3)  # recording yields to the onboard loop (on a vehicle they are two machines)
     link = VehicleLink(TransportConfig(connect=(endpoint,)))
@@ -129,8 +125,7 @@ def run_bench_recording(args: argparse.Namespace) -> int:
     finally:
         stop.set()
         link.close()
-        onboard.terminate()
-        onboard.wait(timeout=10)
+        processes.close()
     if problems:
         raise RuntimeError("the recorded dataset is inconsistent:\n" + "\n".join(problems))
     expected = wall * 50

@@ -98,10 +98,6 @@ class EpisodeRecorder:
     def add_event(self, kind: str, detail: str = "") -> None:
         self.events.append(Event(time.monotonic() - self.started, kind, detail))
 
-    @property
-    def dropped_frames(self) -> int:
-        return sum(e.dropped for e in self.encoders.values())
-
     def keep(self, success: bool | None = None) -> int:
         """Finish the episode and make it part of the dataset; returns its index."""
         if self.done:
