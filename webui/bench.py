@@ -80,9 +80,18 @@ def _sim_session(args: argparse.Namespace) -> Iterator[tuple]:
             link.close()
 
 
-def _track(link, station) -> None:
-    station.start_tracking()
-    _wait(lambda: link.state.latest.mode == Mode.TRACKING, 10, "TRACKING")
+def _track(link, station, timeout: float = 30.0) -> None:
+    """Ask for TRACKING until onboard grants it: on a starved machine the anchoring target can
+    arrive late, and onboard rightly refuses 'track' without a fresh one."""
+    deadline = time.monotonic() + timeout
+    while True:
+        station.start_tracking()
+        try:
+            _wait(lambda: link.state.latest.mode == Mode.TRACKING, 2.0, "TRACKING")
+            return
+        except TimeoutError:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"onboard did not enter TRACKING within {timeout} s") from None
 
 
 def _gizmo_latency(
