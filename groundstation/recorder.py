@@ -16,13 +16,13 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from flyinghand.groundstation.dataset.layout import DatasetError, VectorFeature, VideoFeature
 from flyinghand.groundstation.dataset.writer import DatasetWriter, EpisodeRecorder
 from flyinghand.groundstation.link import VehicleLink
+from flyinghand.groundstation.pilots.base import Command
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
 
@@ -48,13 +48,21 @@ def camera_features(cameras: dict[str, tuple[int, int]]) -> tuple[VideoFeature, 
     return tuple(VideoFeature(f"observation.images.{n}", h, w) for n, (h, w) in cameras.items())
 
 
-@dataclass(frozen=True)
-class Command:
-    """What the pilot commands now: the action column."""
-
-    ee_pos: tuple[float, float, float]
-    ee_quat: tuple[float, float, float, float]
-    gripper: float
+def frame_values(
+    cmd: Command, state: msg.VehicleState, tel: msg.Telemetry | None, latency_ms: float
+) -> dict[str, list[float]]:
+    """One row's vector columns (``VECTORS``), from what the ground sees of the vehicle."""
+    return {
+        "action": [*cmd.ee_pos, *cmd.ee_quat, cmd.gripper],
+        "observation.state": [*state.ee_pos, *state.ee_quat, state.gripper],
+        "observation.base_pose": [*state.base_pos, *state.base_quat],
+        "observation.joints": list(state.theta),
+        "mpc.solve_ms": [tel.solve_ms if tel else np.nan],
+        "mpc.ok": [float(tel is not None and tel.solver_status in ("", "ok", "success"))],
+        "l1.wrench": list(tel.l1_wrench) if tel else [np.nan] * 6,
+        "link.latency_ms": [latency_ms],
+        "mode": [float(MODES.index(state.mode))],
+    }
 
 
 class RecorderError(RuntimeError):
@@ -202,19 +210,13 @@ class EpisodeRecording:
 
     def _row(self, state: msg.VehicleState, cmd: Command) -> tuple[dict, dict]:
         tel = self.link.telemetry.latest
-        tel = tel if isinstance(tel, msg.Telemetry) else None
         lat = self.link.latency.samples
-        values = {
-            "action": [*cmd.ee_pos, *cmd.ee_quat, cmd.gripper],
-            "observation.state": [*state.ee_pos, *state.ee_quat, state.gripper],
-            "observation.base_pose": [*state.base_pos, *state.base_quat],
-            "observation.joints": list(state.theta),
-            "mpc.solve_ms": [tel.solve_ms if tel else np.nan],
-            "mpc.ok": [float(tel is not None and tel.solver_status in ("", "ok", "success"))],
-            "l1.wrench": list(tel.l1_wrench) if tel else [np.nan] * 6,
-            "link.latency_ms": [lat[-1] if lat else np.nan],
-            "mode": [float(MODES.index(state.mode))],
-        }
+        values = frame_values(
+            cmd,
+            state,
+            tel if isinstance(tel, msg.Telemetry) else None,
+            lat[-1] if lat else float("nan"),
+        )
         images = {
             f"observation.images.{n}": self.link.cameras[n].latest.jpeg  # type: ignore[union-attr]
             for n in self.cameras

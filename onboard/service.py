@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 from flyinghand.onboard.allocation import Allocator
-from flyinghand.onboard.backend import Actuation, Backend, disarmed_actuation
+from flyinghand.onboard.backend import Actuation, Backend, CameraImage, disarmed_actuation
 from flyinghand.onboard.clock import Clock
 from flyinghand.onboard.controller import Controller, ControlOutput, Reference
 from flyinghand.onboard.estimator import StateEstimate, estimate_state
@@ -49,6 +49,8 @@ class TickRecord:
     actuation: Actuation
     tick_ms: float
     statuses: list[msg.Status] = field(default_factory=list)
+    images: list[CameraImage] = field(default_factory=list)
+    """Camera frames captured since the last tick (published, if there is a session)."""
 
 
 class OnboardService:
@@ -206,9 +208,9 @@ class OnboardService:
         self._last_stamp = est.stamp
         self.backend.write(act)
         tick_ms = (time.perf_counter() - t0) * 1e3
-        self._publish(now, est, ref, output, act, saturated, tick_ms, period)
+        images = self._publish(now, est, ref, output, act, saturated, tick_ms, period)
         self.ticks += 1
-        rec = TickRecord(now, self.mode, est, ref, output, act, tick_ms, statuses)
+        rec = TickRecord(now, self.mode, est, ref, output, act, tick_ms, statuses, images)
         for cb in self.on_tick:
             cb(rec)
         return rec
@@ -433,10 +435,10 @@ class OnboardService:
         saturated: bool,
         tick_ms: float,
         period: float,
-    ) -> None:
+    ) -> list[CameraImage]:
+        images = self.backend.read_cameras()  # taken every tick: the rig never backs up
         if not self._pub:
-            self.backend.read_cameras()  # nobody to send them to; keep the rig from backing up
-            return
+            return images
         self._seq["state"] += 1
         t = self._target
         state = msg.VehicleState(
@@ -480,7 +482,7 @@ class OnboardService:
             qp_iterations=0 if output is None else output.iterations,
         )
         self._pub["telemetry"].put(msg.encode(tel))
-        for img in self.backend.read_cameras():
+        for img in images:
             pub = self._pub.get(f"camera/{img.camera}")
             if pub is None:
                 continue
@@ -499,3 +501,4 @@ class OnboardService:
                     )
                 )
             )
+        return images

@@ -21,6 +21,16 @@ _WORLD = 'contype="1" conaffinity="1"'
 _BASE = 'contype="2" conaffinity="1"'
 _ARM = 'contype="4" conaffinity="1"'
 _VISUAL = 'contype="0" conaffinity="0"'
+JAW_HALF_THICKNESS = 0.004
+GRIP_CONTACT = 'solref="0.004 1" solimp="0.95 0.99 0.001"'
+"""Stiff contacts for the pads and what they grasp: with MuJoCo's default time constant a 30 g
+object squeezed at several newtons sinks a centimetre into the pads and slips out."""
+PAD_CENTRE_X = 0.06
+"""The middle of the jaw pads along the tool's x axis (m): clear of the last link's end cap."""
+JAWS = ("jaw_left", "jaw_right")
+JAW_SQUEEZE = 0.01
+"""A closed command drives each jaw this far past closed (m): what it holds is squeezed at the
+servo's force limit instead of a force that depends on the object's width."""
 
 
 def _v(x: Array | tuple[float, ...] | list[float]) -> str:
@@ -79,11 +89,18 @@ def _arm_xml(p: VehicleParams) -> str:
         f'<geom type="box" size="0.015 0.035 0.01" pos="-0.015 0 0" mass="0" '
         f'rgba=".8 .8 .8 1" {_VISUAL}/>',
     ]
-    half = p.gripper.max_opening / 2
-    for side in (1, -1):
+    g = p.gripper
+    for side, name in ((1, "left"), (-1, "right")):
+        # A jaw slides along the tool's y axis; its qpos is the pad's inner face distance from
+        # the tool axis (0 = closed).
         ee.append(
-            f'<geom type="box" size="0.02 0.004 0.012" pos="0.02 {side * half:.4f} 0" '
-            f'mass="0" rgba=".8 .5 .1 1" {_ARM}/>'
+            f'<body name="jaw_{name}" pos="{PAD_CENTRE_X} 0 0">'
+            f'<joint name="jaw_{name}" type="slide" axis="0 {side} 0" range="0 {g.max_opening / 2}" '
+            f'damping="{2 * np.sqrt(g.stiffness * g.finger_mass):.4g}" armature="0.005"/>'
+            f'<geom name="jaw_{name}" type="box" size="0.02 {JAW_HALF_THICKNESS} 0.012" '
+            f'pos="0 {side * JAW_HALF_THICKNESS} 0" mass="{g.finger_mass}" '
+            f'friction="{g.friction} 0.1 0.001" condim="4" {GRIP_CONTACT} rgba=".8 .5 .1 1" '
+            f"{_ARM}/></body>"
         )
     if "ee" in cams:
         c = cams["ee"]
@@ -150,15 +167,26 @@ def _actuators_xml(p: VehicleParams) -> str:
         xml.append(
             f'<motor name="servo{i + 1}" joint="j{i + 1}" ctrllimited="true" ctrlrange="{-t} {t}"/>'
         )
+    g = p.gripper
+    for jaw in JAWS:
+        xml.append(
+            f'<position name="{jaw}" joint="{jaw}" kp="{g.stiffness}" '
+            f'ctrlrange="{-JAW_SQUEEZE} {g.max_opening / 2}" '
+            f'forcerange="{-g.max_force} {g.max_force}"/>'
+        )
     xml.append("</actuator>")
     return "".join(xml)
 
 
-def _scene_xml() -> str:
-    objects = "".join(
-        f'<geom name="{o.name}" type="{o.shape}" pos="{_v(o.pos)}" size="{_v(o.size)}" '
-        f'rgba="{_v(o.rgba)}" {_WORLD}/>'
-        for o in WORLD_OBJECTS
+def _scene_xml(task_xml: str | None) -> str:
+    objects = (
+        ""
+        if task_xml is not None
+        else "".join(
+            f'<geom name="{o.name}" type="{o.shape}" pos="{_v(o.pos)}" size="{_v(o.size)}" '
+            f'rgba="{_v(o.rgba)}" {_WORLD}/>'
+            for o in WORLD_OBJECTS
+        )
     )
     return (
         '<light pos="0 0 4" dir="0 0 -1" directional="true" diffuse=".7 .7 .7" castshadow="false"/>'
@@ -172,19 +200,25 @@ def build_mjcf(
     base_pos: Array | None = None,
     timestep: float = 0.002,
     scene: bool = True,
+    task_xml: str | None = None,
 ) -> str:
-    """MJCF text of the vehicle at ``base_pos`` (default: resting on its gear at the origin)."""
+    """MJCF text of the vehicle at ``base_pos`` (default: resting on its gear at the origin).
+
+    ``task_xml`` (worldbody elements of a task's fixtures and objects) replaces the default
+    room's furniture."""
     if base_pos is None:
         base_pos = np.array([0.0, 0.0, params.base.gear_height + 0.015])
-    world = _scene_xml() if scene else ""
+    world = _scene_xml(task_xml) if scene else ""
     return (
         '<mujoco model="flyinghand"><compiler angle="radian" autolimits="true"/>'
-        f'<option timestep="{timestep}" integrator="implicitfast"/>'
+        f'<option timestep="{timestep}" integrator="implicitfast" cone="elliptic" impratio="10" noslip_iterations="3"/>'
         '<visual><quality shadowsize="0" offsamples="0"/><global offwidth="640" offheight="480"/>'
         '<headlight ambient=".35 .35 .35" diffuse=".5 .5 .5"/></visual>'
         '<asset><texture name="grid" type="2d" builtin="checker" rgb1=".82 .82 .84" '
         'rgb2=".68 .68 .7" width="256" height="256"/>'
         '<material name="grid" texture="grid" texrepeat="8 8" reflectance="0"/></asset>'
-        f"<worldbody>{world}{_base_xml(params, np.asarray(base_pos, dtype=float))}</worldbody>"
+        f"<worldbody>{world}{_base_xml(params, np.asarray(base_pos, dtype=float))}"
+        # After the vehicle: its free joint stays first in qpos, where the plant reads it.
+        f"{task_xml if scene and task_xml else ''}</worldbody>"
         f"{_actuators_xml(params)}</mujoco>"
     )

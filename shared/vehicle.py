@@ -95,6 +95,14 @@ class ArmParams:
 class GripperParams:
     max_opening: float
     """Jaw opening at command 0 (m)."""
+    finger_mass: float = 0.015
+    """Mass of each jaw (kg)."""
+    max_force: float = 12.0
+    """Squeeze force limit of each jaw's servo (N)."""
+    stiffness: float = 1500.0
+    """Position gain of each jaw's servo (N/m)."""
+    friction: float = 1.5
+    """Sliding friction coefficient of the jaw pads."""
 
 
 @dataclass(frozen=True)

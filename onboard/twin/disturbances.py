@@ -74,10 +74,14 @@ def perturb_params(
     direction = rng.normal(size=3)
     direction /= np.linalg.norm(direction)
     com = direction * rng.uniform(*cfg.com_offset_m)
+    inertia = np.array(b.inertia_diag) * (1 + u(cfg.inertia_scale, 3))
+    # A rigid body's principal moments obey I_k <= the sum of the other two (the nominal
+    # flat hexarotor is close to the limit about z): cap the draw there.
+    inertia = np.minimum(inertia, 0.99 * (inertia.sum() - inertia))
     base = dataclasses.replace(
         b,
         mass=b.mass * (1 + u(cfg.mass_scale)),
-        inertia_diag=tuple(np.array(b.inertia_diag) * (1 + u(cfg.inertia_scale, 3))),
+        inertia_diag=tuple(inertia),
         com_offset=tuple(com),
     )
     n = a.n_joints

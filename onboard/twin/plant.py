@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-from flyinghand.shared.mjcf import build_mjcf
+from flyinghand.shared.mjcf import JAW_SQUEEZE, JAWS, build_mjcf
 from flyinghand.shared.rotations import Array
 from flyinghand.shared.vehicle import VehicleParams
 
@@ -26,9 +26,10 @@ class Plant:
         base_pos: Array | None = None,
         theta0: Array | None = None,
         timestep: float = 0.002,
+        task_xml: str | None = None,
     ) -> None:
         self.params = params
-        self.xml = build_mjcf(params, base_pos=base_pos, timestep=timestep)
+        self.xml = build_mjcf(params, base_pos=base_pos, timestep=timestep, task_xml=task_xml)
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -37,13 +38,25 @@ class Plant:
         self._joint_dof = np.array([m.jnt_dofadr[m.joint(f"j{i + 1}").id] for i in range(4)])
         self._rotor_sites = [m.site(f"rotor{i}").id for i in range(self.n_rotors)]
         self._base_body = m.body("base").id
+        self._jaw_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in JAWS])
+        self._jaw_act = np.array([m.actuator(j).id for j in JAWS])
+        self._servo_act = np.array([m.actuator(f"servo{i + 1}").id for i in range(4)])
+        self._half_open = params.gripper.max_opening / 2
+        # Geoms that may touch the world without it being a crash: landing feet and jaw pads.
+        self._allowed_contact = {
+            g for g in range(m.ngeom) if (m.geom(g).name or "").startswith(("foot", "jaw_"))
+        }
+        self._vehicle_geoms = {
+            g for g in range(m.ngeom) if m.body_rootid[m.geom_bodyid[g]] == self._base_body
+        }
         self.theta_cmd = np.array(params.arm.theta_default if theta0 is None else theta0, float)
         self.data.qpos[self._joint_qpos] = self.theta_cmd
         self.motor_angle = self.theta_cmd.copy()
         self.servo_offset = np.zeros(4)
         """Servo zero-calibration error (rad): the servo drives to theta_cmd + offset."""
-        self.gripper = 0.0
         self.gripper_cmd = 0.0
+        self.data.qpos[self._jaw_qpos] = self._half_open
+        self.data.ctrl[self._jaw_act] = self._half_open
         self.wind_force = np.zeros(3)
         self.armed = False
         mujoco.mj_forward(m, self.data)
@@ -81,6 +94,20 @@ class Plant:
     @property
     def theta(self) -> Array:
         return self.data.qpos[self._joint_qpos].copy()
+
+    @property
+    def gripper(self) -> float:
+        """Jaw closure as the servo reports it: 0 open, 1 closed (mean of the two jaws)."""
+        opening = float(np.mean(self.data.qpos[self._jaw_qpos]))
+        return float(np.clip(1.0 - opening / self._half_open, 0.0, 1.0))
+
+    def close_jaws_on(self, half_width: float) -> None:
+        """Start with the jaws closed on an object ``half_width`` (m) wide each side, squeezing
+        (a task that begins with the object in hand)."""
+        self.gripper_cmd = 1.0
+        self.data.qpos[self._jaw_qpos] = half_width
+        self.data.ctrl[self._jaw_act] = -JAW_SQUEEZE
+        mujoco.mj_forward(self.model, self.data)
 
     @property
     def ee_pos(self) -> Array:
@@ -126,8 +153,10 @@ class Plant:
         q = d.qpos[self._joint_qpos]
         qd = d.qvel[self._joint_dof]
         torque = self._kp * _dead_zone(self.motor_angle - q, self._half_play) - self._kv * qd
-        d.ctrl[self.n_rotors :] = np.clip(torque, -self._tau_max, self._tau_max)
-        self.gripper += (self.gripper_cmd - self.gripper) * (dt / 0.15)
+        d.ctrl[self._servo_act] = np.clip(torque, -self._tau_max, self._tau_max)
+        # Jaw servo set-point: open .. JAW_SQUEEZE past closed, so a held object is squeezed.
+        g = self.gripper_cmd
+        d.ctrl[self._jaw_act] = (1.0 - g) * self._half_open - g * JAW_SQUEEZE
         # External forces: wind on the base, ground-effect thrust gain per rotor.
         d.qfrc_applied[:] = 0
         d.xfrc_applied[self._base_body, :3] = self.wind_force
@@ -153,16 +182,22 @@ class Plant:
         mujoco.mj_step(m, d)
 
     def crashed(self) -> bool:
-        """Anything but the landing-gear feet touching the world, or flipped over."""
+        return self.crash_reason() is not None
+
+    def crash_reason(self) -> str | None:
+        """Why this state is a crash — the vehicle's body or arm links touching anything (its
+        feet and jaw pads may), or flipped over — or None."""
         R = self.data.xmat[self._base_body].reshape(3, 3)
         if R[2, 2] < 0.3:
-            return True
+            return "flipped over"
         m, d = self.model, self.data
         for k in range(d.ncon):
             c = d.contact[k]
-            for g in (c.geom1, c.geom2):
-                name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
-                body = m.geom_bodyid[g]
-                if body != 0 and not name.startswith("foot"):
-                    return True
-        return False
+            for g, other in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
+                if g in self._vehicle_geoms and g not in self._allowed_contact:
+                    return f"{_geom_name(m, g)} touched {_geom_name(m, other)}"
+        return None
+
+
+def _geom_name(m: mujoco.MjModel, g: int) -> str:
+    return m.geom(g).name or f"geom {g} of body {m.body(m.geom_bodyid[g]).name!r}"

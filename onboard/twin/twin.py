@@ -22,6 +22,7 @@ from flyinghand.onboard.twin.disturbances import (
     perturb_params,
 )
 from flyinghand.onboard.twin.plant import Plant
+from flyinghand.onboard.twin.tasks import Task, make_task
 from flyinghand.shared.kinematics import arm_fk, arm_mass_moment
 from flyinghand.shared.rotations import Array, exp_so3, matrix_to_quat, quat_to_matrix
 from flyinghand.shared.rotors import allocation_matrix
@@ -41,6 +42,11 @@ class TwinConfig:
     threaded_cameras: bool = True
     """Render in a separate process (realtime). Lockstep runs pass False: inline, deterministic."""
     physics_dt: float = 0.002
+    task: str = ""
+    """A manipulation task's scene (``onboard/twin/tasks``) instead of the default room; with a
+    task, the vehicle starts at the task's start pose (``start`` must be "hover")."""
+    task_seed: int = 0
+    """Seed of the task's initial conditions."""
 
 
 def hover_thrusts(params: VehicleParams, theta: Array) -> Array:
@@ -70,6 +76,11 @@ class TwinBackend(Backend):
         self.wind = Wind(config.disturbances, self.rng)
         lat = config.disturbances.mocap_latency_s
         self.mocap_latency = float(self.rng.uniform(*lat)) if lat[1] > 0 else 0.0
+        self.task: Task | None = None
+        if config.task:
+            if config.start != "hover":
+                raise ValueError(f"task {config.task!r} starts in the air: use start 'hover'")
+            self.task = make_task(config.task, config.task_seed)
         self.plant: Plant | None = None
         self.rig: CameraRig | None = None
         self._mocap: deque[tuple[float, Array, Array]] = deque(maxlen=256)
@@ -80,16 +91,22 @@ class TwinBackend(Backend):
     def connect(self) -> None:
         p = self.plant_params
         theta0 = p.arm.theta_stow if self.config.start == "ground" else p.arm.theta_default
-        self.plant = Plant(p, timestep=self.config.physics_dt, theta0=np.array(theta0))
+        task_xml = self.task.xml() if self.task is not None else None
+        self.plant = Plant(
+            p, timestep=self.config.physics_dt, theta0=np.array(theta0), task_xml=task_xml
+        )
         if self.config.start == "hover":
             theta = np.array(self.nominal.arm.theta_default)
+            hover_ee = self.task.start_ee if self.task is not None else self.config.hover_ee
             # Place the base so that the nominal model puts the EE at hover_ee, level.
-            base = np.array(self.config.hover_ee) - arm_fk(self.nominal.arm, theta)[:3, 3]
+            base = np.array(hover_ee) - arm_fk(self.nominal.arm, theta)[:3, 3]
             self.plant.set_base_pose(base, np.array([1.0, 0.0, 0.0, 0.0]))
             # Trimmed: the rotors already carry the weight and the arm's moment.
             self.plant.settle_rotors(hover_thrusts(self.nominal, theta))
             self.plant.armed = True
             self.plant.data.ctrl[:6] = self.plant.data.act[:6]
+        if self.task is not None:
+            self.task.setup(self.plant)
         if self.config.cameras and p.cameras:
             self.rig = CameraRig(
                 self.plant.xml, p.cameras, separate_process=self.config.threaded_cameras
@@ -194,3 +211,6 @@ class TwinBackend(Backend):
 
     def crashed(self) -> bool:
         return self._require().crashed()
+
+    def crash_reason(self) -> str | None:
+        return self._require().crash_reason()

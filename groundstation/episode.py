@@ -1,0 +1,174 @@
+"""One task episode in lockstep: pilot -> onboard service (checks, controller) -> twin.
+
+The pilot's targets enter the service exactly as the Zenoh link would deliver them (encoded
+payloads into its inbox), so an episode runs the real loop. Every other tick (50 Hz) the
+``on_frame`` callback gets the row a recorder would store: the command, the vehicle's state
+as the ground would see it, and the newest camera frames. The episode ends a few seconds
+after the task's success detector fires, when the pilot has finished its plan, at the task's
+time limit, or on a crash.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from flyinghand.groundstation.pilots.base import Command, Observation, Pilot
+from flyinghand.onboard.backend import CameraImage
+from flyinghand.onboard.clock import LockstepClock
+from flyinghand.onboard.service import OnboardService, TickRecord
+from flyinghand.onboard.twin.disturbances import DisturbanceConfig
+from flyinghand.onboard.twin.tasks import Task
+from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
+from flyinghand.shared import messages as msg
+from flyinghand.shared.messages import Mode
+from flyinghand.shared.rotations import matrix_to_quat
+from flyinghand.shared.vehicle import VehicleParams
+
+PERIOD_S = 0.01
+RECORD_EVERY = 2
+"""Ticks per recorded row: 100 Hz loop, 50 Hz dataset."""
+AFTER_SUCCESS_S = 2.0
+"""The episode goes on this long after success (the policy should learn to finish calmly)."""
+AFTER_PLAN_S = 1.0
+
+
+@dataclass
+class EpisodeResult:
+    task: str
+    seed: int
+    success: bool
+    success_time_s: float | None
+    duration_s: float
+    crashed: bool
+    end_reason: str
+    frames: int
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+FrameSink = Callable[[Command, TickRecord, msg.VehicleState, dict[str, CameraImage]], None]
+
+
+def vehicle_state(rec: TickRecord) -> msg.VehicleState:
+    """The tick as the ground would receive it (the fields the recorder reads)."""
+    est = rec.estimate
+    return msg.VehicleState(
+        seq=0,
+        stamp=rec.t,
+        mode=rec.mode,
+        base_pos=tuple(est.base_pos),
+        base_quat=tuple(matrix_to_quat(est.base_R)),
+        base_vel=(*est.base_lin_vel, *est.base_ang_vel),
+        theta=tuple(est.theta),
+        ee_pos=tuple(est.ee_pos),
+        ee_quat=tuple(matrix_to_quat(est.ee_R)),
+        gripper=est.gripper,
+        ee_target_pos=tuple(rec.reference.ee_pos),
+        ee_target_quat=tuple(matrix_to_quat(rec.reference.ee_R)),
+    )
+
+
+def run_episode(
+    params: VehicleParams,
+    task: Task,
+    pilot: Pilot,
+    controller,
+    *,
+    seed: int,
+    cameras: bool = False,
+    disturbances: DisturbanceConfig | None = None,
+    on_frame: FrameSink | None = None,
+    camera_rate_hz: float = 30.0,
+) -> EpisodeResult:
+    """Fly ``pilot`` on ``task`` (drawn already) until it ends; see the module docstring."""
+    clock = LockstepClock(PERIOD_S)
+    twin = TwinBackend(
+        params,
+        clock,
+        TwinConfig(
+            seed=seed,
+            start="hover",
+            cameras=cameras,
+            threaded_cameras=False,
+            camera_rate_hz=camera_rate_hz,
+            task=task.name,
+            task_seed=task.seed,
+            disturbances=DisturbanceConfig() if disturbances is None else disturbances,
+        ),
+    )
+    service = OnboardService(params, twin, clock, controller, initial_mode=Mode.HOVER)
+    service.start()
+    task = twin.task  # the twin's own draw (the same seed: the same layout)
+    assert task is not None and twin.plant is not None
+    plant = twin.plant
+    latest: dict[str, CameraImage] = {}
+    seq = 0
+    success_t: float | None = None
+    plan_done_t: float | None = None
+    crashed = False
+    frames = 0
+    reason = "time limit"
+    est = None
+    try:
+        ticks = round(task.time_limit_s / PERIOD_S)
+        for i in range(ticks):
+            t = i * PERIOD_S
+            if est is None:
+                pos, quat, grip = plant.ee_pos, matrix_to_quat(plant.ee_R), plant.gripper
+            else:
+                pos, quat, grip = est.ee_pos, matrix_to_quat(est.ee_R), est.gripper
+            obs = Observation(t, pos, quat, grip, task.scene(plant))
+            cmd = pilot.act(obs)
+            seq += 1
+            target = msg.EETarget(
+                seq=seq,
+                stamp=clock.now(),
+                ee_pos=cmd.ee_pos,
+                ee_quat=cmd.ee_quat,
+                gripper=cmd.gripper,
+                source=pilot.name,
+            )
+            service.submit(service.keys.ee_target, msg.encode(target))
+            if i == 0:
+                track = msg.ModeCommand(seq=1, request="track", source=pilot.name)
+                service.submit(service.keys.mode_cmd, msg.encode(track))
+            rec = service.tick()
+            est = rec.estimate
+            for img in rec.images:
+                latest[img.camera] = img
+            if on_frame is not None and i % RECORD_EVERY == 0:
+                if not cameras or len(latest) == len(twin.camera_names):
+                    on_frame(cmd, rec, vehicle_state(rec), dict(latest))
+                    frames += 1
+            why = twin.crash_reason()
+            if why is not None:
+                crashed, reason = True, f"crashed: {why}"
+                break
+            if success_t is None and task.success(plant):
+                success_t = t
+            if pilot.done and plan_done_t is None:
+                plan_done_t = t
+            if success_t is not None and t - success_t >= AFTER_SUCCESS_S:
+                reason = "success"
+                break
+            if plan_done_t is not None and t - plan_done_t >= AFTER_PLAN_S:
+                reason = "plan finished"
+                break
+        final = task.success(plant)
+        return EpisodeResult(
+            task=task.name,
+            seed=seed,
+            success=bool(final and not crashed),
+            success_time_s=success_t,
+            duration_s=float(clock.now()),
+            crashed=crashed,
+            end_reason=reason,
+            frames=frames,
+            metrics={k: float(v) for k, v in task.metrics(plant).items()}
+            | {"ee_error_m": float(np.linalg.norm(est.ee_pos - rec.reference.ee_pos))}
+            if est is not None
+            else {},
+        )
+    finally:
+        service.close()
