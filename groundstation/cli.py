@@ -54,6 +54,40 @@ def _parser() -> argparse.ArgumentParser:
     for name, text in (("info", "episodes, frames, tasks, size"), ("check", "consistency")):
         dataset_sub.add_parser(name, help=text).add_argument("dir", help="dataset directory")
 
+    from flyinghand.onboard.twin.tasks import TASKS
+
+    demos = sub.add_parser(
+        "demos",
+        help="generate scripted demonstrations of a task into a dataset",
+        description="Headless, lockstep: the task's scripted pilot flies the full closed loop "
+        "(MPC + L1, twin) once per seed, recorded at 50 Hz with both cameras into a "
+        "LeRobotDataset v3.0 (appended if DIR holds one). Successful episodes are kept.",
+    )
+    demos.add_argument("--task", required=True, choices=list(TASKS))
+    demos.add_argument("--episodes", type=int, required=True, help="episodes to fly")
+    demos.add_argument("--out", required=True, metavar="DIR", help="dataset directory")
+    demos.add_argument("--seed", type=int, default=0, help="first seed (scene + disturbances)")
+    demos.add_argument("--keep-failures", action="store_true", help="keep failed episodes too")
+    demos.add_argument("--no-progress", action="store_true", help="no progress bar")
+    demos.add_argument("--json", metavar="PATH", help="write the summary as JSON")
+
+    rep = sub.add_parser(
+        "replay",
+        help="replay an episode's recorded EE targets open-loop in the twin",
+        description="Rebuild the episode's task scene, stream its recorded actions to the "
+        "onboard service (lockstep twin) and report the EE deviation from the recorded "
+        "trajectory.",
+    )
+    rep.add_argument("dir", help="dataset directory")
+    rep.add_argument("--episode", type=int, required=True, help="episode index")
+    rep.add_argument(
+        "--disturbance-seed",
+        type=int,
+        default=None,
+        help="fly under this disturbance draw (default: the one recorded: the same flight)",
+    )
+    rep.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+
     bench = sub.add_parser(
         "bench",
         help="run a benchmark and print its table",
@@ -106,6 +140,14 @@ def _parser() -> argparse.ArgumentParser:
     recb.add_argument("--seconds", type=float, default=600.0, help="recorded time (s)")
     recb.add_argument("--episode-seconds", type=float, default=12.0, help="episode length (s)")
     recb.add_argument("--out", metavar="DIR", help="where to write the dataset (default: tmp)")
+    dem = bench_sub.add_parser(
+        "demos",
+        help="demo generation throughput (episodes per minute) for each task",
+        description="Scripted demonstrations of every task recorded with both cameras "
+        "(lockstep), timed per task.",
+    )
+    dem.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    dem.add_argument("--episodes", type=int, default=3, help="episodes per task")
     lat = bench_sub.add_parser(
         "latency",
         help="gizmo -> onboard latency and camera capture -> browser latency",
@@ -170,6 +212,18 @@ def main(argv: list[str] | None = None) -> int:
             from flyinghand.groundstation.dataset.cli import run_dataset
 
             return run_dataset(args)
+        if args.command == "demos":
+            from flyinghand.groundstation.demos import run_demos
+
+            return run_demos(args)
+        if args.command == "replay":
+            from flyinghand.groundstation.replay import run_replay
+
+            return run_replay(args)
+        if args.command == "bench" and args.bench == "demos":
+            from flyinghand.groundstation.demos import run_bench_demos
+
+            return run_bench_demos(args)
         if args.command == "bench" and args.bench == "twin":
             from flyinghand.onboard.bench.twin import run_bench_twin
 

@@ -137,10 +137,10 @@ def run_episode(
             est = rec.estimate
             for img in rec.images:
                 latest[img.camera] = img
-            if on_frame is not None and i % RECORD_EVERY == 0:
-                if not cameras or len(latest) == len(twin.camera_names):
-                    on_frame(cmd, rec, vehicle_state(rec), dict(latest))
-                    frames += 1
+            have_images = not cameras or len(latest) == len(twin.camera_names)
+            if on_frame is not None and i % RECORD_EVERY == 0 and have_images:
+                on_frame(cmd, rec, vehicle_state(rec), dict(latest))
+                frames += 1
             why = twin.crash_reason()
             if why is not None:
                 crashed, reason = True, f"crashed: {why}"

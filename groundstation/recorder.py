@@ -27,6 +27,8 @@ from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
 
 FPS = 50
+AUTO_STOP_S = 3.0
+"""A recording ends this long after onboard reports the task's success (sim)."""
 POSE = ("x", "y", "z", "qw", "qx", "qy", "qz")
 MODES = tuple(Mode)
 VECTORS = (
@@ -49,20 +51,29 @@ def camera_features(cameras: dict[str, tuple[int, int]]) -> tuple[VideoFeature, 
 
 
 def frame_values(
-    cmd: Command, state: msg.VehicleState, tel: msg.Telemetry | None, latency_ms: float
+    cmd: Command,
+    state: msg.VehicleState,
+    *,
+    solve_ms: float,
+    mpc_ok: bool,
+    l1_wrench: tuple[float, ...] | list[float],
+    latency_ms: float,
 ) -> dict[str, list[float]]:
-    """One row's vector columns (``VECTORS``), from what the ground sees of the vehicle."""
+    """One row's vector columns (``VECTORS``); NaN for what is not known (yet)."""
     return {
         "action": [*cmd.ee_pos, *cmd.ee_quat, cmd.gripper],
         "observation.state": [*state.ee_pos, *state.ee_quat, state.gripper],
         "observation.base_pose": [*state.base_pos, *state.base_quat],
         "observation.joints": list(state.theta),
-        "mpc.solve_ms": [tel.solve_ms if tel else np.nan],
-        "mpc.ok": [float(tel is not None and tel.solver_status in ("", "ok", "success"))],
-        "l1.wrench": list(tel.l1_wrench) if tel else [np.nan] * 6,
+        "mpc.solve_ms": [solve_ms],
+        "mpc.ok": [float(mpc_ok)],
+        "l1.wrench": list(l1_wrench),
         "link.latency_ms": [latency_ms],
         "mode": [float(MODES.index(state.mode))],
     }
+
+
+SOLVER_OK = ("", "ok", "success")
 
 
 class RecorderError(RuntimeError):
@@ -94,6 +105,8 @@ class EpisodeRecording:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._status_seen = 0
+        self.auto_stop_at: float | None = None
+        """Monotonic time at which the episode should be kept (the task succeeded)."""
         self._lock = threading.Lock()
         self._finishing: threading.Thread | None = None
 
@@ -112,6 +125,7 @@ class EpisodeRecording:
                 raise RecorderError("nothing to record yet: no vehicle state, target or images")
             self.episode = self.writer.start_episode(task)
             self.success = None
+            self.auto_stop_at = None
             self._status_seen = self.link.status_total
             self._stop = threading.Event()  # per episode: an old sampler never revives
             self._thread = threading.Thread(
@@ -119,6 +133,11 @@ class EpisodeRecording:
             )
             self._thread.start()
             return self.episode.episode_index
+
+    def auto_stop_due(self, now: float | None = None) -> bool:
+        """True once the task succeeded AUTO_STOP_S ago while recording."""
+        t = time.monotonic() if now is None else now
+        return self.recording and self.auto_stop_at is not None and t >= self.auto_stop_at
 
     def mark(self, success: bool) -> None:
         self.success = success
@@ -211,11 +230,14 @@ class EpisodeRecording:
     def _row(self, state: msg.VehicleState, cmd: Command) -> tuple[dict, dict]:
         tel = self.link.telemetry.latest
         lat = self.link.latency.samples
+        tel = tel if isinstance(tel, msg.Telemetry) else None
         values = frame_values(
             cmd,
             state,
-            tel if isinstance(tel, msg.Telemetry) else None,
-            lat[-1] if lat else float("nan"),
+            solve_ms=tel.solve_ms if tel else np.nan,
+            mpc_ok=tel is not None and tel.solver_status in SOLVER_OK,
+            l1_wrench=tel.l1_wrench if tel else [np.nan] * 6,
+            latency_ms=lat[-1] if lat else np.nan,
         )
         images = {
             f"observation.images.{n}": self.link.cameras[n].latest.jpeg  # type: ignore[union-attr]
@@ -248,6 +270,11 @@ class EpisodeRecording:
         for st in statuses[len(statuses) - min(total - self._status_seen, len(statuses)) :]:
             if st.code == msg.StatusCode.MODE_CHANGED:
                 ep.add_event("mode", st.reason)
+            elif st.code == msg.StatusCode.TASK_SUCCESS:
+                ep.add_event("task_success", st.reason)
+                self.success = True
+                if self.auto_stop_at is None:
+                    self.auto_stop_at = time.monotonic() + AUTO_STOP_S
             elif not st.accepted:
                 ep.add_event("rejected", f"[{st.code}] {st.reason}")
             elif st.reason.startswith("e-stop"):

@@ -57,6 +57,15 @@ def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realti
         default="ground",
         help="twin initial condition: disarmed on the ground, or hovering",
     )
+    from flyinghand.onboard.twin.tasks import TASKS
+
+    p.add_argument(
+        "--scene",
+        choices=list(TASKS),
+        default=None,
+        help="a manipulation task's scene in the twin (drawn from --seed); the vehicle starts "
+        "hovering at the task's start pose",
+    )
     p.add_argument("--camera-rate", type=float, default=30.0, help="camera frame rate (Hz)")
     p.add_argument("--no-cameras", action="store_true", help="do not render cameras")
     p.add_argument(
@@ -91,7 +100,9 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
         clock,
         TwinConfig(
             seed=args.seed,
-            start=args.start,
+            start="hover" if args.scene else args.start,
+            task=args.scene or "",
+            task_seed=args.seed,
             cameras=not args.no_cameras,
             camera_rate_hz=args.camera_rate,
             threaded_cameras=args.clock == "realtime",
@@ -111,7 +122,7 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
         controller,
         keys=Keys(args.vehicle_id),
         session=session,
-        initial_mode=Mode.HOVER if args.start == "hover" else Mode.DISARMED,
+        initial_mode=Mode.HOVER if args.start == "hover" or args.scene else Mode.DISARMED,
         base_controller=base_controller,
     )
 

@@ -102,6 +102,11 @@ class Backend(ABC):
     def camera_names(self) -> tuple[str, ...]:
         return ()
 
+    def task_success(self) -> bool | None:
+        """Whether the task in the scene is done (a simulator knows); None: no task, or a
+        real vehicle, where only the operator can tell."""
+        return None
+
     @abstractmethod
     def close(self) -> None:
         """Release devices. Safe to call twice."""

@@ -102,6 +102,7 @@ class OnboardService:
         self._pub: dict[str, zenoh.Publisher] = {}
         self._subs: list[zenoh.Subscriber] = []
         self._token: zenoh.LivelinessToken | None = None
+        self._task_done = False
         self.on_tick: list = []
         """Callables taking a TickRecord, run at the end of each tick."""
 
@@ -184,6 +185,9 @@ class OnboardService:
         statuses: list[msg.Status] = []
         self._drain_inbox(now, est, statuses)
         self._failsafes(now, est, statuses)
+        if not self._task_done and self.backend.task_success():
+            self._task_done = True  # said once: the recorder's auto-stop starts from it
+            self._status(statuses, StatusCode.TASK_SUCCESS, "task success: the detector fired")
         goal = self._update_goal(est, dt)
         ref = self.shaper.step(goal, dt)
         output: ControlOutput | None = None
@@ -411,7 +415,8 @@ class OnboardService:
             seq=self._seq["status"],
             stamp=self.clock.now(),
             code=code,
-            accepted=code in (StatusCode.ACCEPTED, StatusCode.MODE_CHANGED),
+            accepted=code
+            in (StatusCode.ACCEPTED, StatusCode.MODE_CHANGED, StatusCode.TASK_SUCCESS),
             reason=reason,
             mode=self.mode,
             ref_key=key,
@@ -419,7 +424,9 @@ class OnboardService:
             ref_stamp=-1.0 if ref is None else ref.stamp,
         )
         statuses.append(st)
-        if code is not StatusCode.ACCEPTED:
+        if code is StatusCode.TASK_SUCCESS:
+            log.info("%s: %s", code.value, reason)
+        elif code is not StatusCode.ACCEPTED:
             log.warning("%s: %s", code.value, reason)
         pub = self._pub.get("status")
         if pub is not None:

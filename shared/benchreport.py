@@ -21,9 +21,15 @@ def percentiles(
     }
 
 
-def report(name: str, figures: dict[str, float | int | str], json_path: str | None) -> None:
+def report(
+    name: str,
+    figures: dict[str, float | int | str],
+    json_path: str | None,
+    *,
+    heading: str = "flyinghand bench",
+) -> None:
     width = max(len(k) for k in figures)
-    print(f"\n## flyinghand bench {name}\n")
+    print(f"\n## {heading} {name}\n")
     print(f"| {'figure':<{width}} | value |")
     print(f"|{'-' * (width + 2)}|-------|")
     for k, v in figures.items():

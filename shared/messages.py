@@ -135,6 +135,8 @@ class StatusCode(enum.StrEnum):
     TARGET_STALE = "target_stale"
     LINK_LOST = "link_lost"
     MODE_CHANGED = "mode_changed"
+    TASK_SUCCESS = "task_success"
+    """The simulated task's success detector fired (twin only)."""
 
 
 class Status(_Message, frozen=True, kw_only=True):

@@ -95,7 +95,8 @@ def _arm_xml(p: VehicleParams) -> str:
         # the tool axis (0 = closed).
         ee.append(
             f'<body name="jaw_{name}" pos="{PAD_CENTRE_X} 0 0">'
-            f'<joint name="jaw_{name}" type="slide" axis="0 {side} 0" range="0 {g.max_opening / 2}" '
+            f'<joint name="jaw_{name}" type="slide" axis="0 {side} 0" '
+            f'range="0 {g.max_opening / 2}" '
             f'damping="{2 * np.sqrt(g.stiffness * g.finger_mass):.4g}" armature="0.005"/>'
             f'<geom name="jaw_{name}" type="box" size="0.02 {JAW_HALF_THICKNESS} 0.012" '
             f'pos="0 {side * JAW_HALF_THICKNESS} 0" mass="{g.finger_mass}" '
@@ -211,7 +212,9 @@ def build_mjcf(
     world = _scene_xml(task_xml) if scene else ""
     return (
         '<mujoco model="flyinghand"><compiler angle="radian" autolimits="true"/>'
-        f'<option timestep="{timestep}" integrator="implicitfast" cone="elliptic" impratio="10" noslip_iterations="3"/>'
+        # Elliptic friction cones with a high impratio: a grasped object does not creep.
+        f'<option timestep="{timestep}" integrator="implicitfast" cone="elliptic" '
+        'impratio="10"/>'
         '<visual><quality shadowsize="0" offsamples="0"/><global offwidth="640" offheight="480"/>'
         '<headlight ambient=".35 .35 .35" diffuse=".5 .5 .5"/></visual>'
         '<asset><texture name="grid" type="2d" builtin="checker" rgb1=".82 .82 .84" '

@@ -201,3 +201,23 @@ def test_default_stack_takes_off_tracks_with_the_mpc_and_lands(params):
         if svc.mode is Mode.DISARMED:
             break
     assert svc.mode is Mode.DISARMED
+
+
+def test_task_success_is_reported_once_when_the_detector_fires(params):
+    from flyinghand.onboard.twin.tasks.base import set_free_pose
+    from flyinghand.onboard.twin.tasks.peg_in_hole import PEG_HALF_LENGTH
+
+    clock = LockstepClock(0.01)
+    twin = TwinBackend(params, clock, TwinConfig(start="hover", cameras=False, task="peg_in_hole"))
+    svc = OnboardService(params, twin, clock, BaselineController(params), initial_mode=Mode.HOVER)
+    svc.start()
+    codes = [s.code for _ in range(20) for s in svc.tick().statuses]
+    assert StatusCode.TASK_SUCCESS not in codes
+    # Put the peg in the hole (as if flown there); the detector fires on the next tick, once.
+    tip = twin.task.hole_centre + np.array([0.03, 0.0, 0.0])
+    along_x = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    set_free_pose(twin.plant, "peg", tip - np.array([PEG_HALF_LENGTH, 0, 0]), along_x)
+    statuses = [s for _ in range(5) for s in svc.tick().statuses]
+    done = [s for s in statuses if s.code is StatusCode.TASK_SUCCESS]
+    assert len(done) == 1 and done[0].accepted and "task success" in done[0].reason
+    svc.close()

@@ -153,3 +153,53 @@ def test_lockstep_advances_exactly_one_period_per_tick(params):
         m = twin.read()
     assert twin.plant.time == pytest.approx(0.37, abs=1e-9)
     assert m.stamp == pytest.approx(0.37)
+
+
+def _grip(plant, gripper: float, steps: int = 150) -> None:
+    plant.command(
+        armed=False, rotor_thrusts=np.zeros(6), theta_cmd=plant.theta_cmd, gripper=gripper
+    )
+    for _ in range(steps):
+        plant.step()
+
+
+def test_the_jaws_open_close_and_report_their_closure(params):
+    plant = Plant(params)
+    assert plant.gripper == pytest.approx(0.0, abs=1e-6)
+    _grip(plant, 1.0)
+    assert plant.gripper == pytest.approx(1.0, abs=1e-3)
+    # In between, the jaw servos' set-point runs linearly from open to JAW_SQUEEZE past shut.
+    from flyinghand.shared.mjcf import JAW_SQUEEZE
+
+    half = params.gripper.max_opening / 2
+    _grip(plant, 0.5)
+    assert plant.gripper == pytest.approx(1 - (0.5 * half - 0.5 * JAW_SQUEEZE) / half, abs=0.01)
+    _grip(plant, 0.0)
+    assert plant.gripper == pytest.approx(0.0, abs=0.02)
+
+
+def test_a_held_peg_stops_the_jaws_and_stays_in_them(params):
+    twin = TwinBackend(
+        params,
+        LockstepClock(0.01),
+        TwinConfig(start="hover", cameras=False, task="peg_in_hole", task_seed=0),
+    )
+    twin.connect()
+    plant = twin.plant
+    offset0 = plant.ee_R.T @ (plant.data.body("peg").xpos - plant.ee_pos)
+    # Hold the vehicle still (fixed base pose each step) and let gravity pull on the peg.
+    base = plant.data.qpos[:7].copy()
+    for _ in range(500):  # 1 s
+        plant.step()
+        plant.data.qpos[:7] = base
+        plant.data.qvel[:6] = 0.0
+    offset = plant.ee_R.T @ (plant.data.body("peg").xpos - plant.ee_pos)
+    # 20 mm peg in jaws that close to 0: the closure reading stops at ~75 %.
+    assert 0.7 < plant.gripper < 0.8
+    assert np.linalg.norm(offset - offset0) < 0.01
+    twin.close()
+
+
+def test_a_crash_names_what_touched(params):
+    plant = Plant(params, base_pos=np.array([0.0, 0.0, 0.02]))  # body sunk into the floor
+    assert plant.crash_reason() is not None and "touched floor" in plant.crash_reason()

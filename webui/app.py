@@ -51,6 +51,12 @@ def add_ground_args(p: argparse.ArgumentParser, *, with_connect: bool = True) ->
     )
     p.add_argument("--task", default="teleop", help="task name stored with recorded episodes")
     p.add_argument(
+        "--playback",
+        metavar="DIR",
+        help="dataset whose episodes the Playback folder can show beside the live vehicle "
+        "(default: the --record directory)",
+    )
+    p.add_argument(
         "--host-gamepad",
         action="store_true",
         help="also read a gamepad plugged into this machine (SDL): it drives the target for the "
@@ -86,6 +92,7 @@ def open_station(args: argparse.Namespace, connect: list[str]):
         host_pad=host_pad,
         recording=recording,
         task=args.task,
+        playback=args.playback,
     )
     stations.append(station)
     station.start()
@@ -150,6 +157,8 @@ def run_sim(args: argparse.Namespace) -> int:
         cmd += ["--listen", ep]
     if args.no_cameras:
         cmd.append("--no-cameras")
+    if args.scene:
+        cmd += ["--scene", args.scene]
     if args.duration is not None:
         cmd += ["--duration", str(args.duration)]
     onboard = subprocess.Popen(cmd)

@@ -73,6 +73,16 @@ class RecordPanel:
         except (LeaseError, RecorderError) as e:
             notify("Recording", str(e))
 
+    def poll(self) -> None:
+        """Keep the episode once the task's success is a few seconds old (sim auto-stop)."""
+        rec = self.recording
+        if rec.auto_stop_due():
+            try:
+                index = rec.keep_in_background(self._kept)
+                self.last_result = f"task succeeded: saving episode {index}..."
+            except RecorderError:
+                pass  # stopped by hand meanwhile
+
     def _kept(self, index: int | None, error: str) -> None:
         self.last_result = f"kept episode {index}" if index is not None else f"NOT kept: {error}"
 

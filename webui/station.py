@@ -18,6 +18,7 @@ import json
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import viser
@@ -40,6 +41,7 @@ from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix
 from flyinghand.shared.vehicle import VehicleParams
 from flyinghand.webui.frametag import FrameTagError, tag_jpeg
+from flyinghand.webui.playback import EpisodePlayback
 from flyinghand.webui.recordpanel import HOTKEYS, RecordControls, RecordPanel
 from flyinghand.webui.scene import VehicleScene
 from viser import _messages as viser_messages
@@ -156,6 +158,7 @@ class GroundStation:
         host_pad: HostGamepad | None = None,
         recording: EpisodeRecording | None = None,
         task: str = "teleop",
+        playback: str | Path | None = None,
     ) -> None:
         self.link = link
         self.params = params
@@ -179,6 +182,9 @@ class GroundStation:
         self.scene = VehicleScene(
             self.server.scene, params, (safety.workspace_lo, safety.workspace_hi)
         )
+        if playback is None and recording is not None:
+            playback = recording.writer.root
+        self.playback = None if playback is None else EpisodePlayback(self.server, playback)
         gui = self.server.gui
         self.banner = gui.add_markdown("**connecting to the vehicle...**")
         self.status_line = gui.add_markdown("")
@@ -227,6 +233,8 @@ class GroundStation:
             self.host_pad.close()
         if self.recording is not None:
             self.recording.close()  # an unfinished take is not part of the dataset
+        if self.playback is not None:
+            self.playback.stop()
         self.server.stop()
 
     # --- per-browser panel -----------------------------------------------------------------
@@ -460,6 +468,8 @@ class GroundStation:
             )
 
     def _tick(self, now: float, dt: float) -> None:
+        if self.record is not None:
+            self.record.poll()
         state, age = self._state()
         lost = link_lost(age)
         self.banner.content = (

@@ -11,7 +11,6 @@ from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-import numpy as np
 from flyinghand.shared.rotations import Array
 
 
@@ -51,9 +50,10 @@ class Pilot(ABC):
         return False
 
 
-def command(
-    pos: Array, quat: Array = np.array([1.0, 0.0, 0.0, 0.0]), gripper: float = 0.0
-) -> Command:
+LEVEL = (1.0, 0.0, 0.0, 0.0)
+
+
+def command(pos: Array, quat: Array | tuple = LEVEL, gripper: float = 0.0) -> Command:
     return Command(
         tuple(float(v) for v in pos),  # type: ignore[arg-type]
         tuple(float(v) for v in quat),  # type: ignore[arg-type]

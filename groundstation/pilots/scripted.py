@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from flyinghand.groundstation.pilots.waypoints import Segment, WaypointPilot, hold, offset
 from flyinghand.onboard.twin.tasks import Task
+from flyinghand.onboard.twin.tasks import open_and_retrieve as drawer
+from flyinghand.onboard.twin.tasks import rotate_valve as valve
 from flyinghand.onboard.twin.tasks.open_and_retrieve import OpenAndRetrieve
 from flyinghand.onboard.twin.tasks.peg_in_hole import PegInHole
 from flyinghand.onboard.twin.tasks.pick_and_place import PickAndPlace
@@ -21,9 +23,15 @@ PAD_CENTRE = np.array([PAD_CENTRE_X, 0.0, 0.0])
 """The middle of the jaw pads, ahead of the EE frame's origin along the tool's x (m)."""
 OPEN, CLOSED = 0.0, 1.0
 GRASP_S = 0.6
-KNOB_BITE = -0.02
-"""Grasp a knob this far (m) from its middle towards its tip: the last link's end cap, just
-behind the pads, must not touch what the knob sticks out of."""
+
+
+def knob_bite(knob_half_length: float) -> float:
+    """Where the pad centre grasps a knob, from the knob's middle (m, along x): the pads cover
+    its outer 4 cm, so the last link's end cap, just behind the pads, stays off whatever the
+    knob sticks out of."""
+    return -(knob_half_length - 0.02)
+
+
 """Time for the jaws to close or open fully and the grip to settle."""
 
 
@@ -59,6 +67,7 @@ def peg_in_hole(task: PegInHole, rng: np.random.Generator) -> WaypointPilot:
 def rotate_valve(task: RotateValve, rng: np.random.Generator) -> WaypointPilot:
     k = rng.uniform(0.9, 1.1)
     turns = rng.uniform(1.04, 1.1)
+    bite = knob_bite(valve.KNOB_HALF_LENGTH)
 
     def around(s: float, start: Array, goal: Array) -> Array:
         # The pads ride the handle's circle about the hub, from where they grasped it (the
@@ -73,7 +82,7 @@ def rotate_valve(task: RotateValve, rng: np.random.Generator) -> WaypointPilot:
     return WaypointPilot(
         [
             Segment(_jaws_at("handle", dx=-rng.uniform(0.07, 0.09)), 3.0 * k, OPEN, 0.006),
-            Segment(_jaws_at("handle", dx=KNOB_BITE), 1.5 * k, OPEN, settle_m=0.005),
+            Segment(_jaws_at("handle", dx=bite), 1.5 * k, OPEN, settle_m=0.005),
             Segment(hold(), GRASP_S, CLOSED),
             Segment(hold(), 7.0 * k, CLOSED, path=around),
             Segment(hold(), GRASP_S, OPEN),
@@ -85,7 +94,7 @@ def rotate_valve(task: RotateValve, rng: np.random.Generator) -> WaypointPilot:
 def pick_and_place(task: PickAndPlace, rng: np.random.Generator) -> WaypointPilot:
     k = rng.uniform(0.85, 1.15)
     zt = task.layout["table_z"]
-    grasp_z = zt + 0.035
+    grasp_z = zt + 0.045
     lift = rng.uniform(0.05, 0.07)
 
     def at_height(key: str, dx: float, z: float):
@@ -118,8 +127,9 @@ def pick_and_place(task: PickAndPlace, rng: np.random.Generator) -> WaypointPilo
 def open_and_retrieve(task: OpenAndRetrieve, rng: np.random.Generator) -> WaypointPilot:
     k = rng.uniform(0.9, 1.1)
     zf = task.layout["floor_z"]
-    grasp_z = zf + 0.09
-    pull = rng.uniform(0.17, 0.19)
+    grasp_z = zf + 0.12  # high on the block: the wrist and elbow clear the drawer and its knob
+    bite = knob_bite(drawer.KNOB_HALF_LENGTH)
+    pull = rng.uniform(0.15, 0.17)  # short of the rail's end stop (0.2 m)
 
     def over(key: str, dx: float):
         return lambda obs, start: np.array(
@@ -129,16 +139,19 @@ def open_and_retrieve(task: OpenAndRetrieve, rng: np.random.Generator) -> Waypoi
     return WaypointPilot(
         [
             Segment(_jaws_at("knob", dx=-rng.uniform(0.07, 0.09)), 2.2 * k, OPEN, 0.006),
-            Segment(_jaws_at("knob", dx=KNOB_BITE), 1.0 * k, OPEN, settle_m=0.005),
+            Segment(_jaws_at("knob", dx=bite), 1.0 * k, OPEN, settle_m=0.005),
             Segment(hold(), GRASP_S, CLOSED),
             Segment(offset((-pull, 0.0, 0.0)), 2.0 * k, CLOSED),
-            Segment(hold(), 0.5, OPEN),
-            Segment(offset((-0.04, 0.0, 0.0)), 0.6, OPEN),
+            # Let go while backing off from where the jaws are (they lag the target, pulling
+            # against the rail), then wait for the L1 estimate of that pull to unwind: a vehicle
+            # that simply opened its jaws would lurch into the knob.
+            Segment(offset((-0.05, 0.0, 0.0)), 0.7, OPEN, from_measured=True),
+            Segment(hold(), 0.8, OPEN, settle_m=0.005),
             Segment(lambda obs, start: np.array([start[0], start[1], grasp_z]), 0.8, OPEN),
-            Segment(over("object", -0.09), 1.2 * k, OPEN, settle_m=0.006),
-            Segment(over("object", 0.0), 1.0 * k, OPEN, settle_m=0.005),
+            Segment(over("object", -0.09), 1.2 * k, OPEN, settle_m=0.005),
+            Segment(over("object", 0.0), 1.4 * k, OPEN, settle_m=0.005),
             Segment(hold(), GRASP_S, CLOSED),
-            Segment(offset((0.0, 0.0, 0.09)), 1.0 * k, CLOSED),
+            Segment(offset((0.0, 0.0, 0.07)), 1.0 * k, CLOSED),
             Segment(offset((-0.25, 0.0, 0.0)), 1.5 * k, CLOSED),
         ]
     )

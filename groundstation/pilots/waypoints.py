@@ -33,6 +33,9 @@ class Segment:
     """...but no longer than this."""
     path: Callable[[float, Array, Array], Array] | None = None
     """Position at progress s in [0, 1] given (start, goal); default the straight line."""
+    from_measured: bool = False
+    """Start the move from the measured EE rather than the last target: after pulling
+    against something the vehicle lags its target, and would lurch to it on letting go."""
 
 
 def min_jerk(s: float) -> float:
@@ -74,7 +77,9 @@ class WaypointPilot(Pilot):
         self._i = i
         if i < len(self.segments):
             assert self._target is not None
-            self._start = self._target.copy()
+            seg = self.segments[i]
+            self._start = np.asarray(obs.ee_pos if seg.from_measured else self._target, float)
+            self._start = self._start.copy()
             self._goal = np.asarray(self.segments[i].goal(obs, self._start), float)
             self._t0 = obs.t
 

@@ -212,5 +212,8 @@ class TwinBackend(Backend):
     def crashed(self) -> bool:
         return self._require().crashed()
 
+    def task_success(self) -> bool | None:
+        return None if self.task is None else self.task.success(self._require())
+
     def crash_reason(self) -> str | None:
         return self._require().crash_reason()

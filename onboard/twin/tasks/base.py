@@ -22,6 +22,10 @@ if TYPE_CHECKING:
 FIXTURE = 'contype="1" conaffinity="1"'
 
 
+ALONG_X = 'quat="0.7071068 0 0.7071068 0"'
+"""A cylinder's axis (MuJoCo: local z) turned onto x."""
+
+
 def v(x: Any) -> str:
     return " ".join(f"{float(c):.6g}" for c in np.ravel(x))
 

@@ -11,24 +11,24 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from flyinghand.onboard.twin.tasks.base import ALONG_X, Task, body_pose, box, v
 from flyinghand.shared.mjcf import GRIP_CONTACT
-from flyinghand.onboard.twin.tasks.base import Task, body_pose, box, v
 
 if TYPE_CHECKING:
     from flyinghand.onboard.twin.plant import Plant
 
 DRAWER_DEPTH = 0.24
 DRAWER_HALF_WIDTH = 0.08
-FRONT_HEIGHT = 0.05
+FRONT_HEIGHT = 0.03
 KNOB_RADIUS = 0.012
-KNOB_HALF_LENGTH = 0.04
+KNOB_HALF_LENGTH = 0.035  # short: the elbow passes over it on the way to the object
 TRAVEL = 0.20
-OBJECT_HALF = (0.018, 0.018, 0.06)
-OBJECT_X_IN_DRAWER = 0.17
-INTERIOR_HEIGHT = 0.15
+OBJECT_HALF = (0.018, 0.018, 0.07)
+OBJECT_X_IN_DRAWER = 0.12
+INTERIOR_HEIGHT = 0.17
 OPEN_FOR_SUCCESS = 0.12
 """The drawer counts as opened once pulled out this far (m)."""
-LIFT_CLEARANCE = 0.07
+LIFT_CLEARANCE = 0.05
 """The object counts as out once its bottom is this high above the drawer's floor (m), clear of
 the front panel, and it is wholly in front of the cabinet."""
 
@@ -101,11 +101,13 @@ class OpenAndRetrieve(Task):
         for s in (1, -1):
             drawer.append(
                 f'<geom name="drawer_side{"lr"[s < 0]}" type="box" '
-                f'pos="{v((D / 2, s * (W - 0.005), 0.01))}" size="{v((D / 2, 0.005, 0.01))}" {wood}/>'
+                f'pos="{v((D / 2, s * (W - 0.005), 0.01))}" '
+                f'size="{v((D / 2, 0.005, 0.01))}" {wood}/>'
             )
         drawer.append(
-            f'<geom name="drawer_knob" type="cylinder" pos="{v((-KNOB_HALF_LENGTH, 0, FRONT_HEIGHT / 2))}" '
-            f'size="{KNOB_RADIUS} {KNOB_HALF_LENGTH}" quat="0.7071068 0 0.7071068 0" mass="0.02" '
+            f'<geom name="drawer_knob" type="cylinder" '
+            f'pos="{v((-KNOB_HALF_LENGTH, 0, FRONT_HEIGHT / 2))}" '
+            f'size="{KNOB_RADIUS} {KNOB_HALF_LENGTH}" {ALONG_X} mass="0.02" '
             f'friction="1 0.02 0.001" condim="4" {GRIP_CONTACT} rgba=".15 .15 .15 1"/></body>'
         )
         ox = xc + OBJECT_X_IN_DRAWER

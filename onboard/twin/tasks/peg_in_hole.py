@@ -11,9 +11,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from flyinghand.shared.mjcf import PAD_CENTRE_X
-from flyinghand.shared.mjcf import GRIP_CONTACT
-from flyinghand.onboard.twin.tasks.base import Task, body_pose, box, set_free_pose, v
+from flyinghand.onboard.twin.tasks.base import ALONG_X, Task, body_pose, box, set_free_pose, v
+from flyinghand.shared.mjcf import GRIP_CONTACT, PAD_CENTRE_X
 
 if TYPE_CHECKING:
     from flyinghand.onboard.twin.plant import Plant
@@ -64,7 +63,7 @@ class PegInHole(Task):
         ]
         ex, ey, ez = self.start_ee
         peg = (
-            f'<body name="peg" pos="{v((ex + PEG_IN_JAWS_X, ey, ez))}" quat="0.7071068 0 0.7071068 0">'
+            f'<body name="peg" pos="{v((ex + PEG_IN_JAWS_X, ey, ez))}" {ALONG_X}>'
             '<freejoint name="peg"/>'
             f'<geom name="peg" type="cylinder" size="{PEG_RADIUS} {PEG_HALF_LENGTH}" mass="0.03" '
             f'friction="1 0.02 0.001" condim="4" {GRIP_CONTACT} rgba=".9 .85 .2 1"/></body>'

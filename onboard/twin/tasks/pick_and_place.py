@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from flyinghand.shared.mjcf import GRIP_CONTACT
 from flyinghand.onboard.twin.tasks.base import (
     Task,
     body_geoms,
@@ -21,6 +20,7 @@ from flyinghand.onboard.twin.tasks.base import (
     touching,
     v,
 )
+from flyinghand.shared.mjcf import GRIP_CONTACT
 
 if TYPE_CHECKING:
     from flyinghand.onboard.twin.plant import Plant
@@ -35,6 +35,7 @@ SHAPES: dict[str, tuple[str, tuple[float, ...], float]] = {
 PLACE_TOLERANCE = 0.03
 """Object centre within this distance (m, horizontal) of the spot's centre."""
 TABLE_X = (0.25, 0.75)
+TABLE_EDGE_BEHIND = 0.07
 TABLE_HALF_Y = 0.4
 
 
@@ -45,11 +46,16 @@ class PickAndPlace(Task):
     def sample(self, rng: np.random.Generator) -> dict[str, Any]:
         shape = str(rng.choice(list(SHAPES)))
         side = 1.0 if rng.random() < 0.5 else -1.0  # object left or right, spot the other side
+        x = float(rng.uniform(0.38, 0.46))
         return {
             "shape": shape,
             "table_z": float(rng.uniform(1.12, 1.18)),
-            "object_xy": (float(rng.uniform(0.38, 0.46)), side * float(rng.uniform(0.06, 0.14))),
-            "spot_xy": (float(rng.uniform(0.38, 0.46)), -side * float(rng.uniform(0.06, 0.14))),
+            "object_xy": (x, side * float(rng.uniform(0.06, 0.14))),
+            # Along the table's edge (the edge sits just behind both).
+            "spot_xy": (
+                x + float(rng.uniform(-0.01, 0.01)),
+                -side * float(rng.uniform(0.06, 0.14)),
+            ),
         }
 
     @property
@@ -63,7 +69,10 @@ class PickAndPlace(Task):
     def xml(self) -> str:
         L = self.layout
         zt = L["table_z"]
-        (x0, x1), hy = TABLE_X, TABLE_HALF_Y
+        (_, x1), hy = TABLE_X, TABLE_HALF_Y
+        # The table's edge just behind the object and the spot: the wrist link runs back and
+        # down from the jaws and would hit a deeper table top.
+        x0 = min(L["object_xy"][0], L["spot_xy"][0]) - TABLE_EDGE_BEHIND
         table = box(
             "table",
             ((x0 + x1) / 2, 0.0, zt / 2),

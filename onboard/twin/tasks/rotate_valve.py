@@ -11,15 +11,15 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from flyinghand.onboard.twin.tasks.base import ALONG_X, Task, box, v
 from flyinghand.shared.mjcf import GRIP_CONTACT
-from flyinghand.onboard.twin.tasks.base import Task, box, v
 
 if TYPE_CHECKING:
     from flyinghand.onboard.twin.plant import Plant
 
 CRANK_RADIUS = 0.10
 KNOB_RADIUS = 0.012
-KNOB_HALF_LENGTH = 0.04
+KNOB_HALF_LENGTH = 0.05
 WHEEL_THICKNESS = 0.02
 TURN_FOR_SUCCESS = np.deg2rad(330.0)
 """One loop, less a 30 degree tolerance for where the jaws let go."""
@@ -72,12 +72,12 @@ class RotateValve(Task):
             f'<body name="valve" pos="{v((x, y, z))}">'
             '<joint name="valve" type="hinge" axis="1 0 0" damping="0.02" frictionloss="0.03"/>'
             f'<geom name="valve_wheel" type="cylinder" size="{CRANK_RADIUS + 0.03} '
-            f'{WHEEL_THICKNESS / 2}" pos="{-WHEEL_THICKNESS / 2} 0 0" quat="0.7071068 0 0.7071068 0" '
+            f'{WHEEL_THICKNESS / 2}" pos="{-WHEEL_THICKNESS / 2} 0 0" {ALONG_X} '
             'mass="0.3" rgba=".8 .15 .15 1"/>'
             f'<body name="valve_handle" pos="{v(knob_local)}">'
             '<joint name="valve_handle" type="hinge" axis="1 0 0" damping="0.0005"/>'
             f'<geom name="valve_handle" type="cylinder" size="{KNOB_RADIUS} {KNOB_HALF_LENGTH}" '
-            f'quat="0.7071068 0 0.7071068 0" mass="0.02" friction="1 0.02 0.001" condim="4" {GRIP_CONTACT} '
+            f'{ALONG_X} mass="0.02" friction="1 0.02 0.001" condim="4" {GRIP_CONTACT} '
             'rgba=".15 .15 .15 1"/></body></body>'
         )
         return wall + post + wheel
@@ -92,7 +92,7 @@ class RotateValve(Task):
         return float(plant.data.qpos[m.jnt_qposadr[m.joint("valve").id]])
 
     def success(self, plant: Plant) -> bool:
-        return abs(self.turned(plant)) >= TURN_FOR_SUCCESS
+        return bool(abs(self.turned(plant)) >= TURN_FOR_SUCCESS)
 
     def metrics(self, plant: Plant) -> dict[str, float]:
         return {"valve_turned_deg": float(np.rad2deg(self.turned(plant)))}

@@ -1,0 +1,93 @@
+"""Scripted demonstrations recorded into a dataset, and their open-loop replay."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from flyinghand.groundstation.dataset.check import check_dataset, dataset_info
+from flyinghand.groundstation.dataset.layout import EPISODES_PATH, DatasetError, data_path
+from flyinghand.groundstation.demos import generate_demos
+from flyinghand.groundstation.replay import load_episode, replay
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos") / "peg"
+    summary = generate_demos("peg_in_hole", 1, out, seed=1, progress=False)
+    return out, summary
+
+
+def test_a_demo_is_kept_whole_with_its_scene(demo):
+    out, summary = demo
+    assert summary.kept == summary.successes == 1
+    assert check_dataset(out) == []
+    info = dataset_info(out)
+    assert info["episodes"] == 1 and info["frames"] == summary.frames
+    # ~50 Hz of an episode that runs until 2 s after success.
+    r = summary.results[0]
+    assert r.success_time_s is not None
+    assert summary.frames == pytest.approx(r.duration_s * 50, abs=2)
+    row = pq.read_table(out / EPISODES_PATH).to_pylist()[0]
+    assert row["success"] is True
+    events = json.loads(row["events"])
+    scene = json.loads(next(e for e in events if e["kind"] == "scene")["detail"])
+    assert scene["task"] == "peg_in_hole" and scene["seed"] == 1
+    assert any(e["kind"] == "end" and e["detail"] == "success" for e in events)
+
+
+def test_the_action_is_the_command_not_the_measured_pose(demo):
+    out, _ = demo
+    t = pq.read_table(data_path(out, 0))
+    action = np.array(t.column("action").to_pylist())
+    state = np.array(t.column("observation.state").to_pylist())
+    assert action.shape == state.shape == (len(t), 8)
+    lead = np.linalg.norm(action[:, :3] - state[:, :3], axis=1)
+    assert lead.max() > 0.005  # the target leads the vehicle while it moves
+    assert np.all(action[:, 7] == 1.0)  # the peg is held throughout
+    assert 0.5 < state[-1, 7] < 0.9  # jaws closed on a 20 mm peg, not shut
+
+
+def test_replay_with_the_recorded_seed_is_the_same_flight(demo):
+    out, summary = demo
+    figures = replay(out, 0)
+    assert figures["rows_replayed"] >= summary.frames - 2
+    assert figures["ee_deviation_mm_max"] < 1.0
+    assert figures["success"] == 1
+
+
+def test_replay_under_other_disturbances_deviates_but_stays_close(demo):
+    out, _ = demo
+    figures = replay(out, 0, disturbance_seed=11)
+    assert 0.5 < figures["ee_deviation_mm_p95"] < 40.0
+
+
+def test_replay_names_a_missing_episode_and_a_missing_dataset(demo, tmp_path):
+    out, _ = demo
+    with pytest.raises(DatasetError, match="episode 4 is not in .* episodes 0..0"):
+        load_episode(out, 4)
+    with pytest.raises(DatasetError, match="not a dataset"):
+        load_episode(tmp_path, 0)
+
+
+def test_playback_moves_a_ghost_along_the_recorded_path(demo):
+    import viser
+    from flyinghand.webui.playback import EpisodePlayback
+
+    out, _ = demo
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        pb = EpisodePlayback(server, out, fps=500)  # 10x speed: the test stays short
+        assert pb.episode.options[0].startswith("0: insert the 20 mm peg")
+        assert "success" in pb.episode.options[0]
+        pb.play(0)
+        pb.wait(10.0)
+        state = pq.read_table(data_path(out, 0)).column("observation.state").to_pylist()
+        np.testing.assert_allclose(pb.ghost_pos, state[-1][:3], atol=1e-9)
+        assert "played" in pb.line.content
+        with pytest.raises(DatasetError, match="episode 3 has no data file"):
+            pb.play(3)
+    finally:
+        server.stop()
