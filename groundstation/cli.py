@@ -69,6 +69,12 @@ def _parser() -> argparse.ArgumentParser:
     demos.add_argument("--seed", type=int, default=0, help="first seed (scene + disturbances)")
     demos.add_argument("--keep-failures", action="store_true", help="keep failed episodes too")
     demos.add_argument("--no-progress", action="store_true", help="no progress bar")
+    demos.add_argument(
+        "--images",
+        choices=["video", "jpeg"],
+        default="video",
+        help="camera frames as H.264 video (default), or the cameras' JPEGs in the data files",
+    )
     demos.add_argument("--json", metavar="PATH", help="write the summary as JSON")
 
     rep = sub.add_parser(
@@ -140,6 +146,12 @@ def _parser() -> argparse.ArgumentParser:
     recb.add_argument("--seconds", type=float, default=600.0, help="recorded time (s)")
     recb.add_argument("--episode-seconds", type=float, default=12.0, help="episode length (s)")
     recb.add_argument("--out", metavar="DIR", help="where to write the dataset (default: tmp)")
+    recb.add_argument(
+        "--images",
+        choices=["video", "jpeg"],
+        default="video",
+        help="camera frames as H.264 video, or the cameras' JPEGs in the data files",
+    )
     dem = bench_sub.add_parser(
         "demos",
         help="demo generation throughput (episodes per minute) for each task",

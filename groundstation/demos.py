@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from flyinghand.groundstation.dataset.layout import ImageFormat
 from flyinghand.groundstation.dataset.writer import DatasetWriter
 from flyinghand.groundstation.episode import EpisodeResult, run_episode
 from flyinghand.groundstation.pilots import scripted_pilot
@@ -113,13 +114,16 @@ def generate_demos(
     controller: str = "full",
     keep_failures: bool = False,
     progress: bool = True,
+    image_format: ImageFormat = "video",
 ) -> DemoSummary:
     from tqdm import tqdm
 
     make_task(task_name, seed)  # an unknown name fails here, before anything is written
     params = load_vehicle_params()
     cams = {c.name: (c.height, c.width) for c in params.cameras}
-    writer = DatasetWriter(out, fps=FPS, vectors=VECTORS, videos=camera_features(cams))
+    writer = DatasetWriter(
+        out, fps=FPS, vectors=VECTORS, videos=camera_features(cams), image_format=image_format
+    )
     results: list[EpisodeResult] = []
     kept = frames = 0
     t0 = time.perf_counter()
@@ -156,6 +160,7 @@ def run_demos(args: argparse.Namespace) -> int:
         seed=args.seed,
         keep_failures=args.keep_failures,
         progress=not args.no_progress,
+        image_format=args.images,
     )
     for r in summary.results:
         if not r.success:

@@ -19,7 +19,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from flyinghand.groundstation.dataset.layout import DatasetError, VectorFeature, VideoFeature
+from flyinghand.groundstation.dataset.layout import (
+    DatasetError,
+    ImageFormat,
+    VectorFeature,
+    VideoFeature,
+)
 from flyinghand.groundstation.dataset.writer import DatasetWriter, EpisodeRecorder
 from flyinghand.groundstation.link import VehicleLink
 from flyinghand.groundstation.pilots.base import Command
@@ -91,12 +96,18 @@ class EpisodeRecording:
         cameras: dict[str, tuple[int, int]],
         *,
         codec: str = "h264",
+        image_format: ImageFormat = "video",
     ) -> None:
         self.link = link
         self.command = command
         self.cameras = tuple(cameras)
         self.writer = DatasetWriter(
-            root, fps=FPS, vectors=VECTORS, videos=camera_features(cameras), codec=codec
+            root,
+            fps=FPS,
+            vectors=VECTORS,
+            videos=camera_features(cameras),
+            codec=codec,
+            image_format=image_format,
         )
         self.episode: EpisodeRecorder | None = None
         self.success: bool | None = None

@@ -166,3 +166,53 @@ def test_dataset_cli(tmp_path):
     assert r.returncode == 1 and "file-000.parquet: missing (episode 0)" in r.stdout
     r = subprocess.run([*cli, "check", str(tmp_path / "x")], capture_output=True, text=True)
     assert r.returncode == 2 and "is not a LeRobot dataset" in r.stderr
+
+
+def _jpeg(ep: int, i: int) -> bytes:
+    import cv2
+
+    return cv2.imencode(".jpg", image(ep, i))[1].tobytes()
+
+
+def test_jpeg_images_round_trip_byte_for_byte_and_the_check_reads_them(tmp_path):
+    w = DatasetWriter(tmp_path, fps=50, vectors=VECS, videos=CAMS, image_format="jpeg")
+    rec = w.start_episode("pick_and_place")
+    sent = [{c.key: _jpeg(0, i) for c in CAMS} for i in range(25)]
+    for i in range(25):
+        rec.add_frame(frame_values(0, i), sent[i])
+    assert rec.keep() == 0
+    assert check_dataset(tmp_path) == []
+    assert not (tmp_path / "videos").exists()
+    info = dataset_info(tmp_path)
+    assert info["cameras"] == [c.key for c in CAMS] and info["frames"] == 25
+    t = pq.read_table(data_path(tmp_path, 0))
+    for cam in CAMS:
+        got = [v["bytes"] for v in t.column(cam.key).to_pylist()]
+        assert got == [s[cam.key] for s in sent]
+    # A dataset of the other image format is not appended to.
+    with pytest.raises(DatasetError, match="other features"):
+        DatasetWriter(tmp_path, fps=50, vectors=VECS, videos=CAMS)
+    # Bytes that are not a JPEG are refused at the door.
+    w2 = DatasetWriter(tmp_path / "b", fps=50, vectors=VECS, videos=CAMS, image_format="jpeg")
+    bad = w2.start_episode("x")
+    with pytest.raises(DatasetError, match="observation.images.ee: 3 bytes that are not a JPEG"):
+        bad.add_frame(frame_values(0, 0), {CAMS[0].key: _jpeg(0, 0), CAMS[1].key: b"abc"})
+
+
+def test_check_catches_a_truncated_jpeg(tmp_path):
+    import pyarrow as pa
+    from flyinghand.groundstation.dataset.writer import IMAGE_TYPE
+
+    w = DatasetWriter(tmp_path, fps=50, vectors=VECS, videos=CAMS, image_format="jpeg")
+    rec = w.start_episode("pick_and_place")
+    for i in range(10):
+        rec.add_frame(frame_values(0, i), {c.key: _jpeg(0, i) for c in CAMS})
+    rec.keep()
+    path = data_path(tmp_path, 0)
+    t = pq.read_table(path)
+    blobs = t.column(CAMS[1].key).to_pylist()
+    blobs[4] = {"bytes": blobs[4]["bytes"][:-100], "path": None}
+    col = t.schema.get_field_index(CAMS[1].key)
+    pq.write_table(t.set_column(col, CAMS[1].key, pa.array(blobs, IMAGE_TYPE)), path)
+    (problem,) = check_dataset(tmp_path)
+    assert "observation.images.ee row 4 is not a whole JPEG (1 such rows)" in problem

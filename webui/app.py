@@ -51,6 +51,13 @@ def add_ground_args(p: argparse.ArgumentParser, *, with_connect: bool = True) ->
     )
     p.add_argument("--task", default="teleop", help="task name stored with recorded episodes")
     p.add_argument(
+        "--record-images",
+        choices=["video", "jpeg"],
+        default="video",
+        help="camera frames as H.264 video per episode (default), or the cameras' JPEGs in the "
+        "data files (no re-encoding: far less CPU, ~2x the disk)",
+    )
+    p.add_argument(
         "--playback",
         metavar="DIR",
         help="dataset whose episodes the Playback folder can show beside the live vehicle "
@@ -82,7 +89,13 @@ def open_station(args: argparse.Namespace, connect: list[str]):
 
         cameras = {c.name: (c.height, c.width) for c in params.cameras}
         # The recorder's action is what the station commands: bound once it exists.
-        recording = EpisodeRecording(args.record, link, lambda: stations[0].command(), cameras)
+        recording = EpisodeRecording(
+            args.record,
+            link,
+            lambda: stations[0].command(),
+            cameras,
+            image_format=args.record_images,
+        )
     station = GroundStation(
         link,
         params,

@@ -105,7 +105,13 @@ def run_bench_recording(args: argparse.Namespace) -> int:
         if link.state.latest.mode != Mode.TRACKING:
             raise RuntimeError(f"the vehicle did not start tracking ({link.state.latest.mode})")
         cams = {c.name: (c.height, c.width) for c in params.cameras}
-        rec = EpisodeRecording(out, link, lambda: target[-1] if len(target) > 1 else None, cams)
+        rec = EpisodeRecording(
+            out,
+            link,
+            lambda: target[-1] if len(target) > 1 else None,
+            cams,
+            image_format=args.images,
+        )
         board = psutil.Process(onboard.pid)
         me = psutil.Process()
         cpu0 = (_tree_cpu_s(board), _own_cpu_s(me), time.monotonic())
@@ -130,6 +136,7 @@ def run_bench_recording(args: argparse.Namespace) -> int:
         raise RuntimeError("the recorded dataset is inconsistent:\n" + "\n".join(problems))
     expected = wall * 50
     figures = {
+        "images": args.images,
         "recorded_s": wall,
         "episodes": info["episodes"],
         "frames": info["frames"],
@@ -144,6 +151,6 @@ def run_bench_recording(args: argparse.Namespace) -> int:
         "mb_per_minute": info["size_mb"] / (wall / 60),
         **percentiles(keep_s, "keep_episode", "s"),
     }
-    report("recording", figures, args.json)
+    report(f"recording ({args.images})", figures, args.json)
     print(f"\ndataset: {out}")
     return 0

@@ -40,7 +40,7 @@ def dataset_info(root: str | Path) -> dict:
     info = read_info(root)
     episodes = _episodes(root)
     size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
-    videos = [k for k, f in info["features"].items() if f["dtype"] == "video"]
+    videos = [k for k, f in info["features"].items() if f["dtype"] in ("video", "image")]
     tasks = pq.read_table(root / TASKS_PATH).column("task").to_pylist() if episodes else []
     return {
         "episodes": len(episodes),
@@ -62,6 +62,7 @@ def check_dataset(root: str | Path) -> list[str]:
     problems: list[str] = []
     episodes = _episodes(root)
     videos = [k for k, f in info["features"].items() if f["dtype"] == "video"]
+    images = {k: f["shape"] for k, f in info["features"].items() if f["dtype"] == "image"}
     if info["total_episodes"] != len(episodes):
         problems.append(
             f"meta/info.json: total_episodes {info['total_episodes']}, "
@@ -79,7 +80,7 @@ def check_dataset(root: str | Path) -> list[str]:
                 f"{ep['dataset_to_index']}), expected [{expected_start}, {expected_start + n})"
             )
         expected_start += n
-        problems += _check_data(root, idx, n, ep["dataset_from_index"], fps)
+        problems += _check_data(root, idx, n, ep["dataset_from_index"], fps, images)
         for key in videos:
             problems += _check_video(root, key, idx, n, fps)
     if info["total_frames"] != expected_start:
@@ -89,7 +90,9 @@ def check_dataset(root: str | Path) -> list[str]:
     return problems
 
 
-def _check_data(root: Path, idx: int, n: int, start: int, fps: int) -> list[str]:
+def _check_data(
+    root: Path, idx: int, n: int, start: int, fps: int, images: dict[str, list[int]]
+) -> list[str]:
     path = data_path(root, idx)
     name = path.relative_to(root)
     if not path.exists():
@@ -118,7 +121,26 @@ def _check_data(root: Path, idx: int, n: int, start: int, fps: int) -> list[str]
         out.append(f"{name}: episode_index is not {idx} on every row")
     if not np.array_equal(t.column("index").to_numpy(), start + np.arange(n)):
         out.append(f"{name}: index is not {start}..{start + n - 1}")
+    for key, shape in images.items():
+        out += _check_images(t, name, key, shape)
     return out
+
+
+def _check_images(t, name: Path, key: str, shape: list[int]) -> list[str]:
+    """Every row holds a whole JPEG (start and end markers); the first decodes to ``shape``."""
+    import cv2
+
+    if key not in t.column_names:
+        return [f"{name}: no {key} column"]
+    blobs = [None if v is None else v["bytes"] for v in t.column(key).to_pylist()]
+    bad = [i for i, b in enumerate(blobs) if not b or b[:2] != b"\xff\xd8" or b[-2:] != b"\xff\xd9"]
+    if bad:
+        return [f"{name}: {key} row {bad[0]} is not a whole JPEG ({len(bad)} such rows)"]
+    first = cv2.imdecode(np.frombuffer(blobs[0], np.uint8), cv2.IMREAD_COLOR)
+    if first is None or list(first.shape) != list(shape):
+        got = None if first is None else list(first.shape)
+        return [f"{name}: {key} row 0 decodes to {got}, the features say {shape}"]
+    return []
 
 
 def _check_video(root: Path, key: str, idx: int, n: int, fps: int) -> list[str]:

@@ -12,6 +12,12 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
+
+ImageFormat = Literal["video", "jpeg"]
+"""How camera frames are stored: "video" — one H.264 MP4 per camera per episode, encoded while
+recording; "jpeg" — the camera's own JPEG bytes in the data parquet (LeRobot's ``image``
+feature: struct of bytes and path), no decoding or re-encoding at all."""
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -67,12 +73,23 @@ def video_path(root: Path, key: str, episode_index: int) -> Path:
 
 
 def features_schema(
-    vectors: tuple[VectorFeature, ...], videos: tuple[VideoFeature, ...], fps: int, codec: str
+    vectors: tuple[VectorFeature, ...],
+    videos: tuple[VideoFeature, ...],
+    fps: int,
+    codec: str,
+    image_format: ImageFormat = "video",
 ) -> dict:
     features: dict[str, dict] = {}
     for v in vectors:
         features[v.key] = {"dtype": v.dtype, "shape": [len(v.names)], "names": list(v.names)}
     for c in videos:
+        if image_format == "jpeg":
+            features[c.key] = {
+                "dtype": "image",
+                "shape": [c.height, c.width, 3],
+                "names": ["height", "width", "channels"],
+            }
+            continue
         features[c.key] = {
             "dtype": "video",
             "shape": [c.height, c.width, 3],

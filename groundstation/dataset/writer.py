@@ -31,6 +31,7 @@ from flyinghand.groundstation.dataset.layout import (
     TASKS_PATH,
     VIDEO_PATH,
     DatasetError,
+    ImageFormat,
     VectorFeature,
     VideoFeature,
     data_path,
@@ -42,6 +43,21 @@ from flyinghand.groundstation.dataset.layout import (
 )
 from flyinghand.groundstation.dataset.stats import merge_stats, vector_stats
 from flyinghand.groundstation.dataset.video import VideoEncoder
+
+IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+
+
+def _jpeg(key: str, image: bytes | np.ndarray) -> bytes:
+    if isinstance(image, np.ndarray):
+        import cv2
+
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise DatasetError(f"{key}: could not JPEG-encode a {image.shape} image")
+        return buf.tobytes()
+    if not image.startswith(b"\xff\xd8"):
+        raise DatasetError(f"{key}: {len(image)} bytes that are not a JPEG (no SOI marker)")
+    return bytes(image)
 
 
 def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
@@ -69,6 +85,8 @@ class EpisodeRecorder:
     staging: Path
     encoders: dict[str, VideoEncoder]
     columns: dict[str, list[np.ndarray]]
+    images: dict[str, list[bytes]] = field(default_factory=dict)
+    """Per camera, the JPEG of each row (image_format "jpeg"; empty for video)."""
     events: list[Event] = field(default_factory=list)
     started: float = field(default_factory=time.monotonic)
     done: bool = False
@@ -82,7 +100,7 @@ class EpisodeRecorder:
         if self.done:
             raise DatasetError(f"episode {self.episode_index} is already closed")
         missing = [k for k in self.columns if k not in values]
-        missing += [k for k in self.encoders if k not in images]
+        missing += [c.key for c in self.writer.videos if c.key not in images]
         if missing:
             raise DatasetError(f"frame {self.frames} is missing {', '.join(missing)}")
         for key, col in self.columns.items():
@@ -94,6 +112,8 @@ class EpisodeRecorder:
             col.append(v)
         for key, enc in self.encoders.items():
             enc.add(images[key])
+        for key, col in self.images.items():
+            col.append(_jpeg(key, images[key]))
 
     def add_event(self, kind: str, detail: str = "") -> None:
         self.events.append(Event(time.monotonic() - self.started, kind, detail))
@@ -140,12 +160,13 @@ class DatasetWriter:
         videos: tuple[VideoFeature, ...],
         robot_type: str = "flyinghand_uam",
         codec: str = "h264",
+        image_format: ImageFormat = "video",
     ) -> None:
         self.root = Path(root)
-        self.fps, self.codec = fps, codec
+        self.fps, self.codec, self.image_format = fps, codec, image_format
         self.vectors, self.videos = vectors, videos
         self.vector_size = {v.key: len(v.names) for v in vectors}
-        self.features = features_schema(vectors, videos, fps, codec)
+        self.features = features_schema(vectors, videos, fps, codec, image_format)
         self.robot_type = robot_type
         self._active: EpisodeRecorder | None = None
         if (self.root / INFO_PATH).exists():
@@ -201,12 +222,20 @@ class DatasetWriter:
         index = len(self.episodes)
         staging = self.root / STAGING / f"episode-{index:06d}"
         shutil.rmtree(staging, ignore_errors=True)
+        video = self.image_format == "video"
         encoders = {
             c.key: VideoEncoder(staging / f"{c.key}.mp4", c.width, c.height, self.fps, self.codec)
             for c in self.videos
+            if video
         }
         self._active = EpisodeRecorder(
-            self, index, task, staging, encoders, {v.key: [] for v in self.vectors}
+            self,
+            index,
+            task,
+            staging,
+            encoders,
+            {v.key: [] for v in self.vectors},
+            images={} if video else {c.key: [] for c in self.videos},
         )
         return self._active
 
@@ -223,6 +252,8 @@ class DatasetWriter:
             )
             for key, col in ep.columns.items()
         }
+        for key, jpegs in ep.images.items():
+            data[key] = pa.array([{"bytes": b, "path": None} for b in jpegs], IMAGE_TYPE)
         data |= {
             "timestamp": pa.array((frame_index / self.fps).astype(np.float32)),
             "frame_index": pa.array(frame_index),
@@ -231,6 +262,7 @@ class DatasetWriter:
             "task_index": pa.array(np.full(n, task_index, np.int64)),
         }
         staged = ep.staging / "data.parquet"
+        staged.parent.mkdir(parents=True, exist_ok=True)  # (video encoders made it already)
         pq.write_table(pa.table(data), staged)
         loc = episode_location(index)
         row: dict = {
@@ -246,7 +278,7 @@ class DatasetWriter:
             "meta/episodes/chunk_index": 0,
             "meta/episodes/file_index": 0,
         }
-        for c in self.videos:
+        for c in self.videos if self.image_format == "video" else ():
             row[f"videos/{c.key}/chunk_index"] = loc["chunk_index"]
             row[f"videos/{c.key}/file_index"] = loc["file_index"]
             row[f"videos/{c.key}/from_timestamp"] = 0.0
@@ -259,7 +291,7 @@ class DatasetWriter:
         target = data_path(self.root, index)
         target.parent.mkdir(parents=True, exist_ok=True)
         staged.replace(target)
-        for c in self.videos:
+        for c in self.videos if self.image_format == "video" else ():
             dst = video_path(self.root, c.key, index)
             dst.parent.mkdir(parents=True, exist_ok=True)
             (ep.staging / f"{c.key}.mp4").replace(dst)
@@ -291,7 +323,7 @@ class DatasetWriter:
             "fps": self.fps,
             "splits": {"train": f"0:{n}"},
             "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH,
+            "video_path": VIDEO_PATH if self.image_format == "video" and self.videos else None,
             "features": self.features,
         }
         write_json_atomic(self.root / INFO_PATH, info)
