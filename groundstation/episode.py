@@ -17,6 +17,7 @@ import numpy as np
 from flyinghand.groundstation.pilots.base import Command, Observation, Pilot
 from flyinghand.onboard.backend import CameraImage
 from flyinghand.onboard.clock import LockstepClock
+from flyinghand.onboard.controller import Controller
 from flyinghand.onboard.service import OnboardService, TickRecord
 from flyinghand.onboard.twin.disturbances import DisturbanceConfig
 from flyinghand.onboard.twin.tasks import Task
@@ -73,7 +74,7 @@ def run_episode(
     params: VehicleParams,
     task: Task,
     pilot: Pilot,
-    controller,
+    controller: Controller,
     *,
     seed: int,
     cameras: bool = False,
@@ -156,6 +157,9 @@ def run_episode(
                 reason = "plan finished"
                 break
         final = task.success(plant)
+        metrics = {k: float(v) for k, v in task.metrics(plant).items()}
+        if est is not None:
+            metrics["ee_error_m"] = float(np.linalg.norm(est.ee_pos - rec.reference.ee_pos))
         return EpisodeResult(
             task=task.name,
             seed=seed,
@@ -165,10 +169,7 @@ def run_episode(
             crashed=crashed,
             end_reason=reason,
             frames=frames,
-            metrics={k: float(v) for k, v in task.metrics(plant).items()}
-            | {"ee_error_m": float(np.linalg.norm(est.ee_pos - rec.reference.ee_pos))}
-            if est is not None
-            else {},
+            metrics=metrics,
         )
     finally:
         service.close()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 from pathlib import Path
 
@@ -18,6 +19,9 @@ from flyinghand.shared.transport import DEFAULT_ENDPOINT, TransportConfig, open_
 from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH, VehicleParams, load_vehicle_params
 
 CONTROL_PERIOD = 0.01  # 100 Hz
+
+
+log = logging.getLogger(__name__)
 
 
 def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realtime") -> None:
@@ -78,6 +82,12 @@ def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realti
     p.add_argument(
         "--duration", type=float, default=None, help="stop after this many seconds of onboard time"
     )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=20,
+        help="SCHED_FIFO priority of the control loop in realtime (1-99; 0: normal scheduling)",
+    )
 
 
 def make_onboard_controller(name: str, params: VehicleParams) -> Controller:
@@ -127,8 +137,26 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
     )
 
 
+def take_realtime_priority(priority: int) -> bool:
+    """Run the calling thread (the control loop) under SCHED_FIFO, as onboard computers do:
+    the loop sleeps most of each period, and when it wakes nothing of lower priority — the
+    simulated cameras, a recorder, a browser on the same machine — delays its tick. Needs
+    CAP_SYS_NICE; without it the loop runs at normal priority, said once."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError, AttributeError) as exc:
+        log.warning(
+            "control loop stays at normal priority: SCHED_FIFO %d refused (%s)", priority, exc
+        )
+        return False
+    log.info("control loop at SCHED_FIFO priority %d", priority)
+    return True
+
+
 def run_onboard(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if not 0 <= args.rt_priority <= 99:
+        raise SystemExit(f"--rt-priority must be 0 (off) or 1-99, got {args.rt_priority}")
     service = build_service(args)
     signal.signal(signal.SIGTERM, lambda *_: service.stop())
     try:
@@ -139,6 +167,8 @@ def run_onboard(args: argparse.Namespace) -> int:
             f"vehicle '{service.keys.vehicle}', listening on {endpoints}",
             flush=True,
         )
+        if args.clock == "realtime" and args.rt_priority > 0:
+            take_realtime_priority(args.rt_priority)
         service.run(duration=args.duration)
     except KeyboardInterrupt:
         pass

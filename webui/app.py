@@ -164,7 +164,16 @@ def onboard_process(*options: str, quiet: bool = False) -> Iterator[tuple[subpro
 def run_sim(args: argparse.Namespace) -> int:
     endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
     cmd = onboard_command()
-    for name in ("clock", "vehicle_id", "params", "seed", "start", "camera_rate", "controller"):
+    for name in (
+        "clock",
+        "vehicle_id",
+        "params",
+        "seed",
+        "start",
+        "camera_rate",
+        "controller",
+        "rt_priority",
+    ):
         cmd += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
     for ep in args.listen or [DEFAULT_ENDPOINT]:
         cmd += ["--listen", ep]

@@ -59,7 +59,9 @@ def run_bench_recording(args: argparse.Namespace) -> int:
     onboard, endpoint = processes.enter_context(
         onboard_process("--start", "hover", "--camera-rate", "30", quiet=True)
     )
-    os.nice(3)  # recording yields to the onboard loop (on a vehicle they are two machines)
+    # Recording yields to the onboard loop (on a vehicle they are two machines), not to the
+    # twin's simulated cameras (niced further: RENDER_NICENESS).
+    os.nice(3)
     link = VehicleLink(TransportConfig(connect=(endpoint,)))
     stop = threading.Event()
     target: list[Command] = []
@@ -115,6 +117,7 @@ def run_bench_recording(args: argparse.Namespace) -> int:
         board = psutil.Process(onboard.pid)
         me = psutil.Process()
         cpu0 = (_tree_cpu_s(board), _own_cpu_s(me), time.monotonic())
+        cams0 = {name: link.cameras[name].count for name in cams}
         recording_on.set()
         t_end = time.monotonic() + args.seconds
         while time.monotonic() < t_end:
@@ -125,6 +128,11 @@ def run_bench_recording(args: argparse.Namespace) -> int:
             keep_s.append(time.perf_counter() - t0)
         recording_on.clear()
         cpu1 = (_tree_cpu_s(board), _own_cpu_s(me), time.monotonic())
+        cam_rates = {
+            f"{name}_camera_frames_per_s": (link.cameras[name].count - cams0[name])
+            / (cpu1[2] - cpu0[2])
+            for name in cams
+        }
         wall = cpu1[2] - cpu0[2]
         problems = check_dataset(out)
         info = dataset_info(out)
@@ -149,6 +157,7 @@ def run_bench_recording(args: argparse.Namespace) -> int:
         "onboard_cpu_percent": 100 * (cpu1[0] - cpu0[0]) / wall,
         "ground_cpu_percent": 100 * (cpu1[1] - cpu0[1]) / wall,
         "mb_per_minute": info["size_mb"] / (wall / 60),
+        **cam_rates,
         **percentiles(keep_s, "keep_episode", "s"),
     }
     report(f"recording ({args.images})", figures, args.json)
