@@ -160,6 +160,15 @@ def _parser() -> argparse.ArgumentParser:
     )
     dem.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     dem.add_argument("--episodes", type=int, default=3, help="episodes per task")
+    pil = bench_sub.add_parser(
+        "pilots",
+        help="success rate of each task's scripted pilot over seeds (closed loop, lockstep)",
+        description="Each task's scripted pilot through MPC + L1 and the twin (default "
+        "disturbances) on seeds 0..N-1, without cameras: successes, mean episode length, and "
+        "why each failure ended.",
+    )
+    pil.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    pil.add_argument("--seeds", type=int, default=20, help="seeds per task")
     lat = bench_sub.add_parser(
         "latency",
         help="gizmo -> onboard latency and camera capture -> browser latency",
@@ -232,6 +241,10 @@ def main(argv: list[str] | None = None) -> int:
             from flyinghand.groundstation.replay import run_replay
 
             return run_replay(args)
+        if args.command == "bench" and args.bench == "pilots":
+            from flyinghand.groundstation.demos import run_bench_pilots
+
+            return run_bench_pilots(args)
         if args.command == "bench" and args.bench == "demos":
             from flyinghand.groundstation.demos import run_bench_demos
 

@@ -189,3 +189,44 @@ def run_bench_demos(args: argparse.Namespace) -> int:
     figures["episodes_per_task"] = args.episodes
     report("demos", figures, args.json)
     return 0
+
+
+def _fly_scripted(job: tuple[str, int]) -> EpisodeResult:
+    from flyinghand.onboard.bench.flight import make_controller
+
+    name, seed = job
+    params = load_vehicle_params()
+    task = make_task(name, seed)
+    return run_episode(
+        params, task, scripted_pilot(task, seed), make_controller("full", params), seed=seed
+    )
+
+
+def scripted_results(name: str, seeds: range, workers: int = 0) -> list[EpisodeResult]:
+    """The scripted pilot of ``name`` on each seed (no cameras, no recording), in parallel."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    workers = workers or min(len(os.sched_getaffinity(0)), len(seeds))
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(_fly_scripted, [(name, s) for s in seeds]))
+
+
+def run_bench_pilots(args: argparse.Namespace) -> int:
+    """Success rate and episode length of each task's scripted pilot over seeds 0..N-1."""
+    from flyinghand.onboard.twin.tasks import TASKS
+
+    figures: dict[str, float | int | str] = {"seeds": args.seeds}
+    t0 = time.perf_counter()
+    for name in TASKS:
+        results = scripted_results(name, range(args.seeds))
+        ok = [r for r in results if r.success]
+        figures[f"{name}_successes"] = len(ok)
+        figures[f"{name}_success_rate"] = len(ok) / len(results)
+        if ok:
+            figures[f"{name}_episode_s_mean"] = float(np.mean([r.duration_s for r in ok]))
+        failed = [f"{r.seed}: {r.end_reason}" for r in results if not r.success]
+        figures[f"{name}_failed_seeds"] = "; ".join(failed) or "none"
+    figures["wall_s"] = time.perf_counter() - t0
+    report("pilots", figures, args.json)
+    return 0

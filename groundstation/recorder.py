@@ -30,8 +30,12 @@ from flyinghand.groundstation.link import VehicleLink
 from flyinghand.groundstation.pilots.base import Command
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
+from flyinghand.shared.realtime import take_realtime_priority
 
 FPS = 50
+SAMPLER_RT_PRIORITY = 10
+"""SCHED_FIFO priority of the 50 Hz sampler thread (below the onboard loop's 20): it works
+~0.1 ms per row and must not wait behind encoders or the UI; 0 leaves it at normal priority."""
 AUTO_STOP_S = 3.0
 """A recording ends this long after onboard reports the task's success (sim)."""
 POSE = ("x", "y", "z", "qw", "qx", "qy", "qz")
@@ -97,9 +101,11 @@ class EpisodeRecording:
         *,
         codec: str = "h264",
         image_format: ImageFormat = "video",
+        rt_priority: int = SAMPLER_RT_PRIORITY,
     ) -> None:
         self.link = link
         self.command = command
+        self.rt_priority = rt_priority
         self.cameras = tuple(cameras)
         self.writer = DatasetWriter(
             root,
@@ -257,6 +263,8 @@ class EpisodeRecording:
         return values, images
 
     def _run(self, ep: EpisodeRecorder, stop: threading.Event) -> None:
+        if self.rt_priority > 0:
+            take_realtime_priority(self.rt_priority, "recorder sampler")
         period = 1.0 / FPS
         next_t = time.monotonic()
         while not stop.is_set():

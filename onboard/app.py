@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import signal
 from pathlib import Path
 
@@ -15,6 +14,7 @@ from flyinghand.onboard.service import OnboardService
 from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.messages import Mode
+from flyinghand.shared.realtime import take_realtime_priority
 from flyinghand.shared.transport import DEFAULT_ENDPOINT, TransportConfig, open_session
 from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH, VehicleParams, load_vehicle_params
 
@@ -137,22 +137,6 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
     )
 
 
-def take_realtime_priority(priority: int) -> bool:
-    """Run the calling thread (the control loop) under SCHED_FIFO, as onboard computers do:
-    the loop sleeps most of each period, and when it wakes nothing of lower priority — the
-    simulated cameras, a recorder, a browser on the same machine — delays its tick. Needs
-    CAP_SYS_NICE; without it the loop runs at normal priority, said once."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError, AttributeError) as exc:
-        log.warning(
-            "control loop stays at normal priority: SCHED_FIFO %d refused (%s)", priority, exc
-        )
-        return False
-    log.info("control loop at SCHED_FIFO priority %d", priority)
-    return True
-
-
 def run_onboard(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if not 0 <= args.rt_priority <= 99:
@@ -168,7 +152,7 @@ def run_onboard(args: argparse.Namespace) -> int:
             flush=True,
         )
         if args.clock == "realtime" and args.rt_priority > 0:
-            take_realtime_priority(args.rt_priority)
+            take_realtime_priority(args.rt_priority, "control loop")
         service.run(duration=args.duration)
     except KeyboardInterrupt:
         pass

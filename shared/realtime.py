@@ -1,0 +1,23 @@
+"""Real-time scheduling for the threads that must not be late: the onboard control loop, the
+recorder's 50 Hz sampler."""
+
+from __future__ import annotations
+
+import logging
+import os
+
+log = logging.getLogger(__name__)
+
+
+def take_realtime_priority(priority: int, what: str) -> bool:
+    """Run the calling thread under SCHED_FIFO at ``priority``, as onboard computers run their
+    control loops: such a thread sleeps most of each period, and when it wakes nothing of lower
+    priority (simulated cameras, video encoders, a browser on the same machine) delays it. Needs
+    CAP_SYS_NICE; without it the thread keeps normal scheduling, and says so once."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError, AttributeError) as exc:
+        log.warning("%s stays at normal priority: SCHED_FIFO %d refused (%s)", what, priority, exc)
+        return False
+    log.info("%s at SCHED_FIFO priority %d", what, priority)
+    return True
