@@ -13,6 +13,7 @@ recording never waits on a codec and never touches the onboard loop.
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections.abc import Callable
@@ -102,10 +103,14 @@ class EpisodeRecording:
         codec: str = "h264",
         image_format: ImageFormat = "video",
         rt_priority: int = SAMPLER_RT_PRIORITY,
+        scene: dict | None = None,
     ) -> None:
+        """``scene`` (task, seed, layout), when the twin flies one of its tasks, is stored with
+        every episode so ``flyinghand replay`` can rebuild the world."""
         self.link = link
         self.command = command
         self.rt_priority = rt_priority
+        self.scene = scene
         self.cameras = tuple(cameras)
         self.writer = DatasetWriter(
             root,
@@ -141,6 +146,8 @@ class EpisodeRecording:
             if self._sample() is None:
                 raise RecorderError("nothing to record yet: no vehicle state, target or images")
             self.episode = self.writer.start_episode(task)
+            if self.scene is not None:
+                self.episode.add_event("scene", json.dumps(self.scene))
             self.success = None
             self.auto_stop_at = None
             self._status_seen = self.link.status_total

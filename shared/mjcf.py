@@ -65,13 +65,18 @@ def _arm_xml(p: VehicleParams) -> str:
                 f'quat="{_quat(rot_x(arm.dh_alpha[prev]))}"'
             )
         length = float(np.hypot(a, d))
+        mass = arm.link_mass[i]
+        if i == arm.n_joints - 1:
+            # The last link's mass in vehicle.toml includes the gripper: the jaws carry their
+            # share as bodies of their own, so the total stays the parameter file's.
+            mass -= 2 * p.gripper.finger_mass
         geom = (
             f'<geom name="link{i + 1}" type="capsule" fromto="0 0 0 {_v([a, 0.0, d])}" '
-            f'size="{arm.link_radius[i]}" mass="{arm.link_mass[i]}" rgba=".25 .25 .28 1" '
+            f'size="{arm.link_radius[i]}" mass="{mass:.6g}" rgba=".25 .25 .28 1" '
             f"{_ARM}/>"
             if length > 2 * arm.link_radius[i]
             else f'<geom name="link{i + 1}" type="sphere" size="{arm.link_radius[i] * 1.5}" '
-            f'mass="{arm.link_mass[i]}" rgba=".25 .25 .28 1" {_ARM}/>'
+            f'mass="{mass:.6g}" rgba=".25 .25 .28 1" {_ARM}/>'
         )
         xml.append(
             f'<body name="link{i + 1}" {attrs}>'

@@ -50,18 +50,16 @@ def test_the_action_is_the_command_not_the_measured_pose(demo):
     assert 0.5 < state[-1, 7] < 0.9  # jaws closed on a 20 mm peg, not shut
 
 
-def test_replay_with_the_recorded_seed_is_the_same_flight(demo):
+def test_replay_with_the_recorded_seed_flies_the_recorded_path(demo):
+    """Same scene, same disturbance draw: only the 50 Hz record of a 100 Hz command stream
+    differs (each recorded action is held for two ticks)."""
     out, summary = demo
     figures = replay(out, 0)
     assert figures["rows_replayed"] >= summary.frames - 2
-    assert figures["ee_deviation_mm_max"] < 1.0
+    assert figures["ee_deviation_mm_max"] < 5.0
     assert figures["success"] == 1
-
-
-def test_replay_under_other_disturbances_deviates_but_stays_close(demo):
-    out, _ = demo
-    figures = replay(out, 0, disturbance_seed=11)
-    assert 0.5 < figures["ee_deviation_mm_p95"] < 40.0
+    other = replay(out, 0, disturbance_seed=11)  # other wind and model mismatch: drifts more
+    assert figures["ee_deviation_mm_p95"] < other["ee_deviation_mm_p95"] < 40.0
 
 
 def test_replay_names_a_missing_episode_and_a_missing_dataset(demo, tmp_path):

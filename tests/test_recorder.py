@@ -22,7 +22,6 @@ def link():
     with onboard_process("--start", "hover", "--camera-rate", "30") as (_, endpoint):
         os.nice(2)  # the sampler and encoders yield to the onboard loop on these two cores
         link = VehicleLink(TransportConfig(connect=(endpoint,)))
-        link.test_endpoint = endpoint  # type: ignore[attr-defined]
         try:
             deadline = time.monotonic() + 60
             while time.monotonic() < deadline and len(link.cameras) < 2:
@@ -80,38 +79,30 @@ def test_discard_rerecord_and_refusals(link, tmp_path):
 
 
 def test_task_success_from_onboard_marks_the_take_and_stops_it_a_few_seconds_later(link, tmp_path):
-    """A TASK_SUCCESS status, as the onboard service publishes it (here from a second Zenoh
-    session on the vehicle's endpoint), marks the episode a success and makes it due to stop
-    AUTO_STOP_S later."""
+    """A TASK_SUCCESS status, stored by the link as its status subscriber stores what onboard
+    publishes (the transport of statuses is tested in test_zenoh_integration), marks the episode
+    a success and makes it due to stop AUTO_STOP_S later."""
     from flyinghand.groundstation.recorder import AUTO_STOP_S
     from flyinghand.shared import messages as msg
-    from flyinghand.shared.keys import Keys
-    from flyinghand.shared.transport import TransportConfig, open_session
 
     rec = EpisodeRecording(tmp_path, link, lambda: COMMAND, CAMS)
     rec.start("peg_in_hole")
-    session = open_session(TransportConfig(connect=(link.test_endpoint,)))
-    try:
-        pub = session.declare_publisher(Keys().status)
-        time.sleep(0.5)  # let the publisher's declaration reach the link
-        status = msg.Status(
-            seq=1,
-            code=msg.StatusCode.TASK_SUCCESS,
-            accepted=True,
-            reason="task success",
-            mode=msg.Mode.TRACKING,
-        )
-        sent = time.monotonic()
-        pub.put(msg.encode(status))
-        deadline = sent + AUTO_STOP_S + 5
-        while time.monotonic() < deadline and not rec.auto_stop_due():
-            assert time.monotonic() - sent < AUTO_STOP_S + 4
-            time.sleep(0.02)
-        waited = time.monotonic() - sent
-        assert rec.auto_stop_due() and rec.success is True
-        assert AUTO_STOP_S - 0.1 <= waited <= AUTO_STOP_S + 2.0
-    finally:
-        session.close()
+    time.sleep(0.3)
+    status = msg.Status(
+        seq=1,
+        code=msg.StatusCode.TASK_SUCCESS,
+        accepted=True,
+        reason="task success",
+        mode=msg.Mode.TRACKING,
+    )
+    sent = time.monotonic()
+    link.statuses.append(status)
+    link.status_total += 1
+    while time.monotonic() - sent < AUTO_STOP_S + 3 and not rec.auto_stop_due():
+        time.sleep(0.02)
+    waited = time.monotonic() - sent
+    assert rec.auto_stop_due() and rec.success is True
+    assert AUTO_STOP_S - 0.1 <= waited <= AUTO_STOP_S + 1.0
     assert rec.keep() == 0
     row = pq.read_table(tmp_path / EPISODES_PATH).to_pylist()[0]
     assert row["success"] is True

@@ -71,6 +71,16 @@ def add_ground_args(p: argparse.ArgumentParser, *, with_connect: bool = True) ->
     )
 
 
+def _scene(args: argparse.Namespace) -> dict | None:
+    """The twin's task scene that ``flyinghand sim --scene`` flies (None for ``ground``)."""
+    name = getattr(args, "scene", None)
+    if not name:
+        return None
+    from flyinghand.onboard.twin.tasks import make_task
+
+    return {"task": name, "seed": args.seed, "layout": make_task(name, args.seed).layout}
+
+
 def open_station(args: argparse.Namespace, connect: list[str]):
     from flyinghand.webui.station import GroundStation
 
@@ -95,6 +105,7 @@ def open_station(args: argparse.Namespace, connect: list[str]):
             lambda: stations[0].command(),
             cameras,
             image_format=args.record_images,
+            scene=_scene(args),
         )
     station = GroundStation(
         link,

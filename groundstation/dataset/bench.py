@@ -59,9 +59,7 @@ def run_bench_recording(args: argparse.Namespace) -> int:
     onboard, endpoint = processes.enter_context(
         onboard_process("--start", "hover", "--camera-rate", "30", quiet=True)
     )
-    # Recording yields to the onboard loop (on a vehicle they are two machines), not to the
-    # twin's simulated cameras (niced further: RENDER_NICENESS).
-    os.nice(3)
+    os.nice(3)  # recording yields to the onboard loop (on a vehicle they are two machines)
     link = VehicleLink(TransportConfig(connect=(endpoint,)))
     stop = threading.Event()
     target: list[Command] = []

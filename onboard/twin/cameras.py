@@ -94,9 +94,6 @@ def _render_process(
 ) -> None:
     # One rendering thread in Mesa's llvmpipe: leave the other core to the control loop.
     os.environ.setdefault("LP_NUM_THREADS", "1")
-    # A real camera is its own hardware: the simulated one yields the CPU to the control loop
-    # (and to a recorder on the same machine), rendering fewer frames when the machine is full.
-    os.nice(RENDER_NICENESS)
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         renderer = _Renderer(xml, cameras, quality)
@@ -117,9 +114,6 @@ def _render_process(
         except (EOFError, OSError):
             break  # the parent went away: nothing left to render for
     renderer.close()
-
-
-RENDER_NICENESS = 6
 
 
 class CameraRig:
