@@ -152,6 +152,12 @@ def _parser() -> argparse.ArgumentParser:
         default="video",
         help="camera frames as H.264 video, or the cameras' JPEGs in the data files",
     )
+    recb.add_argument(
+        "--camera-nice",
+        type=int,
+        default=0,
+        help="niceness of the twin's camera renderer (its frames yield to the loop and recorder)",
+    )
     dem = bench_sub.add_parser(
         "demos",
         help="demo generation throughput (episodes per minute) for each task",

@@ -73,6 +73,13 @@ def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realti
     p.add_argument("--camera-rate", type=float, default=30.0, help="camera frame rate (Hz)")
     p.add_argument("--no-cameras", action="store_true", help="do not render cameras")
     p.add_argument(
+        "--camera-nice",
+        type=int,
+        default=0,
+        help="niceness of the twin's camera renderer (0-19): on a full machine, fewer frames "
+        "instead of less time for everything else",
+    )
+    p.add_argument(
         "--controller",
         choices=["mpc", "mpc-no-l1", "baseline"],
         default="mpc",
@@ -116,6 +123,7 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
             cameras=not args.no_cameras,
             camera_rate_hz=args.camera_rate,
             threaded_cameras=args.clock == "realtime",
+            camera_niceness=args.camera_nice,
         ),
     )
     controller = make_onboard_controller(args.controller, params)

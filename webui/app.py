@@ -184,6 +184,7 @@ def run_sim(args: argparse.Namespace) -> int:
         "camera_rate",
         "controller",
         "rt_priority",
+        "camera_nice",
     ):
         cmd += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
     for ep in args.listen or [DEFAULT_ENDPOINT]:

@@ -57,7 +57,15 @@ def run_bench_recording(args: argparse.Namespace) -> int:
     out = Path(args.out or tempfile.mkdtemp(prefix="fh-bench-recording-")) / "dataset"
     processes = contextlib.ExitStack()  # the onboard service ends with this function
     onboard, endpoint = processes.enter_context(
-        onboard_process("--start", "hover", "--camera-rate", "30", quiet=True)
+        onboard_process(
+            "--start",
+            "hover",
+            "--camera-rate",
+            "30",
+            "--camera-nice",
+            str(args.camera_nice),
+            quiet=True,
+        )
     )
     os.nice(3)  # recording yields to the onboard loop (on a vehicle they are two machines)
     link = VehicleLink(TransportConfig(connect=(endpoint,)))
@@ -143,6 +151,7 @@ def run_bench_recording(args: argparse.Namespace) -> int:
     expected = wall * 50
     figures = {
         "images": args.images,
+        "camera_nice": args.camera_nice,
         "recorded_s": wall,
         "episodes": info["episodes"],
         "frames": info["frames"],

@@ -139,12 +139,13 @@ def open_and_retrieve(task: OpenAndRetrieve, rng: np.random.Generator) -> Waypoi
     return WaypointPilot(
         [
             Segment(_jaws_at("knob", dx=-rng.uniform(0.07, 0.09)), 2.2 * k, OPEN, 0.006),
-            Segment(_jaws_at("knob", dx=bite), 1.0 * k, OPEN, settle_m=0.005),
+            Segment(_jaws_at("knob", dx=bite), 1.5 * k, OPEN, settle_m=0.005),
             Segment(hold(), GRASP_S, CLOSED),
             Segment(offset((-pull, 0.0, 0.0)), 2.0 * k, CLOSED),
             # Let go while backing off from where the jaws are (they lag the target, pulling
             # against the rail), then wait for the L1 estimate of that pull to unwind: a vehicle
             # that simply opened its jaws would lurch into the knob.
+            Segment(hold(), 0.6, CLOSED, from_measured=True),  # stop pulling, still holding
             Segment(offset((-0.05, 0.0, 0.0)), 0.7, OPEN, from_measured=True),
             Segment(hold(), 0.8, OPEN, settle_m=0.005),
             Segment(lambda obs, start: np.array([start[0], start[1], grasp_z]), 0.8, OPEN),

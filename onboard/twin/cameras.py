@@ -90,8 +90,10 @@ class _Renderer:
 
 
 def _render_process(
-    conn: Connection, xml: str, cameras: tuple[CameraParams, ...], quality: int
+    conn: Connection, xml: str, cameras: tuple[CameraParams, ...], quality: int, niceness: int
 ) -> None:
+    if niceness:
+        os.nice(niceness)
     # One rendering thread in Mesa's llvmpipe: leave the other core to the control loop.
     os.environ.setdefault("LP_NUM_THREADS", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -125,6 +127,7 @@ class CameraRig:
         separate_process: bool,
         jpeg_quality: int = 80,
         start_timeout_s: float = 60.0,
+        niceness: int = 0,
     ) -> None:
         self.cameras = cameras
         self._seq = 0
@@ -143,7 +146,7 @@ class CameraRig:
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
             target=_render_process,
-            args=(child, xml, cameras, jpeg_quality),
+            args=(child, xml, cameras, jpeg_quality, niceness),
             daemon=True,
             name="twin-cameras",
         )

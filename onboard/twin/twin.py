@@ -47,6 +47,9 @@ class TwinConfig:
     task, the vehicle starts at the task's start pose (``start`` must be "hover")."""
     task_seed: int = 0
     """Seed of the task's initial conditions."""
+    camera_niceness: int = 0
+    """Niceness of the renderer process (realtime): > 0 lets a full machine take frames from
+    the simulated cameras rather than time from the rest."""
 
 
 def hover_thrusts(params: VehicleParams, theta: Array) -> Array:
@@ -109,7 +112,10 @@ class TwinBackend(Backend):
             self.task.setup(self.plant)
         if self.config.cameras and p.cameras:
             self.rig = CameraRig(
-                self.plant.xml, p.cameras, separate_process=self.config.threaded_cameras
+                self.plant.xml,
+                p.cameras,
+                separate_process=self.config.threaded_cameras,
+                niceness=self.config.camera_niceness,
             )
         self._t_offset = self.clock.now() - self.plant.time
         self._record_mocap()
