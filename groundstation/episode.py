@@ -18,12 +18,12 @@ from flyinghand.groundstation.pilots.base import Command, Observation, Pilot
 from flyinghand.onboard.backend import CameraImage
 from flyinghand.onboard.clock import LockstepClock
 from flyinghand.onboard.controller import Controller
-from flyinghand.onboard.service import OnboardService, TickRecord
+from flyinghand.onboard.service import OnboardService, TickRecord, state_message
 from flyinghand.onboard.twin.disturbances import DisturbanceConfig
 from flyinghand.onboard.twin.tasks import Task
 from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 from flyinghand.shared import messages as msg
-from flyinghand.shared.messages import Mode
+from flyinghand.shared.messages import Mode, StatusCode
 from flyinghand.shared.rotations import matrix_to_quat
 from flyinghand.shared.vehicle import VehicleParams
 
@@ -53,21 +53,7 @@ FrameSink = Callable[[Command, TickRecord, msg.VehicleState, dict[str, CameraIma
 
 def vehicle_state(rec: TickRecord) -> msg.VehicleState:
     """The tick as the ground would receive it (the fields the recorder reads)."""
-    est = rec.estimate
-    return msg.VehicleState(
-        seq=0,
-        stamp=rec.t,
-        mode=rec.mode,
-        base_pos=tuple(est.base_pos),
-        base_quat=tuple(matrix_to_quat(est.base_R)),
-        base_vel=(*est.base_lin_vel, *est.base_ang_vel),
-        theta=tuple(est.theta),
-        ee_pos=tuple(est.ee_pos),
-        ee_quat=tuple(matrix_to_quat(est.ee_R)),
-        gripper=est.gripper,
-        ee_target_pos=tuple(rec.reference.ee_pos),
-        ee_target_quat=tuple(matrix_to_quat(rec.reference.ee_R)),
-    )
+    return state_message(rec.t, rec.mode, rec.estimate, rec.reference)
 
 
 def run_episode(
@@ -146,7 +132,8 @@ def run_episode(
             if why is not None:
                 crashed, reason = True, f"crashed: {why}"
                 break
-            if success_t is None and task.success(plant):
+            # The service runs the detector each tick and reports it once: no second call here.
+            if success_t is None and any(st.code is StatusCode.TASK_SUCCESS for st in rec.statuses):
                 success_t = t
             if pilot.done and plan_done_t is None:
                 plan_done_t = t

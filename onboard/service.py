@@ -53,6 +53,34 @@ class TickRecord:
     """Camera frames captured since the last tick (published, if there is a session)."""
 
 
+def state_message(
+    now: float,
+    mode: Mode,
+    est: StateEstimate,
+    ref: Reference,
+    *,
+    seq: int = 0,
+    target: msg.EETarget | None = None,
+) -> msg.VehicleState:
+    """The ``VehicleState`` a tick publishes (``target``: the newest accepted, acknowledged)."""
+    return msg.VehicleState(
+        seq=seq,
+        stamp=now,
+        mode=mode,
+        base_pos=tuple(est.base_pos),
+        base_quat=tuple(matrix_to_quat(est.base_R)),
+        base_vel=(*est.base_lin_vel, *est.base_ang_vel),
+        theta=tuple(est.theta),
+        ee_pos=tuple(est.ee_pos),
+        ee_quat=tuple(matrix_to_quat(est.ee_R)),
+        gripper=est.gripper,
+        ee_target_pos=tuple(ref.ee_pos),
+        ee_target_quat=tuple(matrix_to_quat(ref.ee_R)),
+        target_ack_seq=-1 if target is None else target.seq,
+        target_ack_stamp=-1.0 if target is None else target.stamp,
+    )
+
+
 class OnboardService:
     def __init__(
         self,
@@ -448,22 +476,7 @@ class OnboardService:
             return images
         self._seq["state"] += 1
         t = self._target
-        state = msg.VehicleState(
-            seq=self._seq["state"],
-            stamp=now,
-            mode=self.mode,
-            base_pos=tuple(est.base_pos),
-            base_quat=tuple(matrix_to_quat(est.base_R)),
-            base_vel=(*est.base_lin_vel, *est.base_ang_vel),
-            theta=tuple(est.theta),
-            ee_pos=tuple(est.ee_pos),
-            ee_quat=tuple(matrix_to_quat(est.ee_R)),
-            gripper=est.gripper,
-            ee_target_pos=tuple(ref.ee_pos),
-            ee_target_quat=tuple(matrix_to_quat(ref.ee_R)),
-            target_ack_seq=-1 if t is None else t.seq,
-            target_ack_stamp=-1.0 if t is None else t.stamp,
-        )
+        state = state_message(now, self.mode, est, ref, seq=self._seq["state"], target=t)
         self._pub["state"].put(msg.encode(state))
         self._seq["telemetry"] += 1
         zeros6 = (0.0,) * 6
