@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+from bisect import bisect_right
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,15 +19,32 @@ from flyinghand.shared import messages as msg
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.transport import TransportConfig, open_session
 
+HISTORY_LEN = 512
+"""Messages a stream keeps with their arrival times: 5 s of state at 100 Hz, 17 s of one
+camera at 30 Hz — far longer than any stall a consumer (the recorder) must ride out."""
+
 
 @dataclass
 class Stream:
-    """Newest message of one stream plus arrival times (for rates)."""
+    """Newest message of one stream, arrival times (for rates) and a short timed history."""
 
     latest: object | None = None
     count: int = 0
     arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
     errors: int = 0
+    history: deque[tuple[float, object]] = field(default_factory=lambda: deque(maxlen=HISTORY_LEN))
+
+    def add(self, m: object, t: float) -> None:
+        self.history.append((t, m))
+        self.latest = m
+        self.count += 1
+        self.arrivals.append(t)
+
+    def at(self, t: float) -> object | None:
+        """The newest message that had arrived by monotonic time ``t`` (None: none kept)."""
+        hist = list(self.history)  # a snapshot: the network thread appends concurrently
+        i = bisect_right(hist, t, key=lambda e: e[0])
+        return hist[i - 1][1] if i else None
 
     def rate_hz(self, window_s: float = 2.0) -> float:
         now = time.monotonic()
@@ -84,9 +102,7 @@ class VehicleLink:
             except msg.MessageError:
                 stream.errors += 1
                 return
-            stream.latest = m
-            stream.count += 1
-            stream.arrivals.append(time.monotonic())
+            stream.add(m, time.monotonic())
             if then is not None:
                 then(m)
 

@@ -7,8 +7,10 @@ held until the next one arrives: 30 Hz cameras in a 50 Hz dataset). Extra column
 joint angles, MPC solve time and status, L1 estimates, link latency, mode. Events (mode changes,
 rejections, e-stop, take-over) are stored with the episode.
 
-The sampler runs in its own thread; the video encoders in theirs (``dataset.video``), so
-recording never waits on a codec and never touches the onboard loop.
+The sampler runs in its own thread, a little behind real time, and builds each 50 Hz row from
+the link's timed histories, so a stalled sampler catches up instead of dropping rows; the video
+encoders run in theirs (``dataset.video``), so recording never waits on a codec and never touches
+the onboard loop.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from __future__ import annotations
 import json
 import threading
 import time
+from bisect import bisect_right
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -27,7 +31,7 @@ from flyinghand.groundstation.dataset.layout import (
     VideoFeature,
 )
 from flyinghand.groundstation.dataset.writer import DatasetWriter, EpisodeRecorder
-from flyinghand.groundstation.link import VehicleLink
+from flyinghand.groundstation.link import HISTORY_LEN, VehicleLink
 from flyinghand.groundstation.pilots.base import Command
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
@@ -37,6 +41,9 @@ FPS = 50
 SAMPLER_RT_PRIORITY = 10
 """SCHED_FIFO priority of the 50 Hz sampler thread (below the onboard loop's 20): it works
 ~0.1 ms per row and must not wait behind encoders or the UI; 0 leaves it at normal priority."""
+LAG_S = 0.1
+"""Rows are built this far behind real time: by then every stream's message for the slot has
+arrived (state 100 Hz, cameras 30 Hz, all through the network thread)."""
 AUTO_STOP_S = 3.0
 """A recording ends this long after onboard reports the task's success (sim)."""
 POSE = ("x", "y", "z", "qw", "qx", "qy", "qz")
@@ -123,7 +130,8 @@ class EpisodeRecording:
         self.episode: EpisodeRecorder | None = None
         self.success: bool | None = None
         self.late_samples = 0
-        """50 Hz slots missed because the sampler was starved (each is a row not recorded)."""
+        """50 Hz slots that could not be recorded (each is a row missing): only a stall longer
+        than the link's histories (seconds) loses any."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._status_seen = 0
@@ -242,19 +250,22 @@ class EpisodeRecording:
 
     # --- sampling --------------------------------------------------------------------------
     def _sample(self) -> tuple[dict, dict] | None:
-        state = self.link.state.latest
-        cmd = self.command()
-        frames = {n: self.link.cameras.get(n) for n in self.cameras}
+        """A row from what is newest now (None: something is missing); ``start`` asks this."""
+        return self._row_at(time.monotonic(), self.command())
+
+    def _row_at(self, t: float, cmd: Command | None) -> tuple[dict, dict] | None:
+        """The row for monotonic time ``t``: each stream's newest message that had arrived by
+        then, from the link's timed histories (None: a stream has nothing that old)."""
+        state = self.link.state.at(t)
+        streams = [self.link.cameras.get(n) for n in self.cameras]
+        frames = [None if s is None else s.at(t) for s in streams]
         if not isinstance(state, msg.VehicleState) or cmd is None:
             return None
-        if any(s is None or not isinstance(s.latest, msg.CameraFrame) for s in frames.values()):
+        if any(not isinstance(f, msg.CameraFrame) for f in frames):
             return None
-        return self._row(state, cmd)
-
-    def _row(self, state: msg.VehicleState, cmd: Command) -> tuple[dict, dict]:
-        tel = self.link.telemetry.latest
-        lat = self.link.latency.samples
+        tel = self.link.telemetry.at(t)
         tel = tel if isinstance(tel, msg.Telemetry) else None
+        lat = self.link.latency.samples
         values = frame_values(
             cmd,
             state,
@@ -264,32 +275,50 @@ class EpisodeRecording:
             latency_ms=lat[-1] if lat else np.nan,
         )
         images = {
-            f"observation.images.{n}": self.link.cameras[n].latest.jpeg  # type: ignore[union-attr]
-            for n in self.cameras
+            f"observation.images.{n}": f.jpeg  # type: ignore[union-attr]
+            for n, f in zip(self.cameras, frames, strict=True)
         }
         return values, images
 
     def _run(self, ep: EpisodeRecorder, stop: threading.Event) -> None:
+        """Slot k of the episode is monotonic time t0 + k/FPS. Rows are built LAG_S behind real
+        time from the link's timed histories, so a sampler the machine starved for a while
+        catches up with every slot's own data instead of losing rows. The command is sampled
+        on every wake and held between wakes (it is the one stream with no history of its
+        own): across a stall, the slots inside it carry the command from before it."""
         if self.rt_priority > 0:
             take_realtime_priority(self.rt_priority, "recorder sampler")
         period = 1.0 / FPS
-        next_t = time.monotonic()
-        while not stop.is_set():
-            row = self._sample()
-            if row is not None:
+        commands: deque[tuple[float, Command]] = deque(maxlen=HISTORY_LEN)
+        t0 = time.monotonic()
+        first = self.command()
+        if first is not None:
+            commands.append((t0, first))
+        k = 0
+        while True:
+            stopping = stop.is_set()
+            now = time.monotonic()
+            cmd = self.command()
+            if cmd is not None:
+                commands.append((now, cmd))
+            horizon = now if stopping else now - LAG_S  # at stop: everything up to now
+            while t0 + k * period <= horizon:
+                t = t0 + k * period
+                k += 1
+                i = bisect_right(commands, t, key=lambda e: e[0])
+                row = self._row_at(t, commands[i - 1][1] if i else None)
+                if row is None:
+                    self.late_samples += 1  # a slot older than what the histories keep
+                    continue
                 try:
                     ep.add_frame(*row)
                 except DatasetError as exc:
                     ep.add_event("error", str(exc))
                     return
             self._log_statuses(ep)
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay < -period:
-                self.late_samples += int(-delay / period)  # the 50 Hz slots that were missed
-                next_t = time.monotonic()  # resynchronise rather than burst
-            elif delay > 0:
-                stop.wait(delay)
+            if stopping:
+                return
+            stop.wait(max(0.0, t0 + k * period + LAG_S - time.monotonic()))
 
     def _log_statuses(self, ep: EpisodeRecorder) -> None:
         total, statuses = self.link.status_total, list(self.link.statuses)

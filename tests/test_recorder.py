@@ -38,16 +38,18 @@ CAMS = {"base": (480, 640), "ee": (480, 640)}
 
 def test_records_commanded_action_measured_state_and_both_cameras(link, tmp_path):
     rec = EpisodeRecording(tmp_path, link, lambda: COMMAND, CAMS)
+    t0 = time.monotonic()
     assert rec.start("rotate_valve") == 0
     time.sleep(2.0)
     link.send_mode("estop")  # an event during the episode
     time.sleep(0.5)
+    elapsed = time.monotonic() - t0  # start to stop (keep then waits for the encoders)
     assert rec.keep() == 0
     assert check_dataset(tmp_path) == []
     info = dataset_info(tmp_path)
     assert info["cameras"] == ["observation.images.base", "observation.images.ee"]
-    # 2.5 s at 50 Hz, less what a loaded machine lets slip (counted, never silent).
-    assert 100 <= info["frames"] + rec.late_samples <= 130
+    assert rec.late_samples == 0
+    assert abs(info["frames"] - elapsed * 50) <= 3  # every 50 Hz slot from start to keep
     t = pq.read_table(data_path(tmp_path, 0))
     action = np.stack(t.column("action").to_numpy(zero_copy_only=False))
     assert np.allclose(action, [*COMMAND.ee_pos, *COMMAND.ee_quat, COMMAND.gripper])
@@ -57,6 +59,38 @@ def test_records_commanded_action_measured_state_and_both_cameras(link, tmp_path
     assert modes[-1] == "ESTOP" and modes[0] != "ESTOP"
     events = json.loads(pq.read_table(tmp_path / EPISODES_PATH).column("events")[0].as_py())
     assert any(e["kind"] == "estop" for e in events), events
+
+
+def test_a_stalled_sampler_catches_up_with_each_slots_own_data(link, tmp_path):
+    """The machine starves the sampler for 0.6 s (here: one row takes that long to hand over);
+    the slots inside the stall are still recorded, each from the state that had arrived by its
+    own time, so nothing is lost and the stall does not show as repeated rows."""
+    rec = EpisodeRecording(tmp_path, link, lambda: COMMAND, CAMS)
+    t0 = time.monotonic()
+    rec.start("peg_in_hole")
+    add_frame = rec.episode.add_frame
+    calls = []
+
+    def stalling(values, images):
+        calls.append(time.monotonic())
+        if len(calls) == 20:
+            time.sleep(0.6)
+        add_frame(values, images)
+
+    rec.episode.add_frame = stalling
+    time.sleep(2.0)
+    elapsed = time.monotonic() - t0
+    assert rec.keep() == 0
+    assert rec.late_samples == 0
+    info = dataset_info(tmp_path)
+    assert abs(info["frames"] - elapsed * 50) <= 3
+    t = pq.read_table(data_path(tmp_path, 0))
+    stamps = t.column("timestamp").to_numpy()
+    assert np.allclose(np.diff(stamps), 0.02)
+    base = np.stack(t.column("observation.base_pose").to_numpy(zero_copy_only=False))
+    stall = base[20:50]  # the slots recorded in the burst after the stall
+    repeats = np.sum(np.all(np.diff(stall, axis=0) == 0, axis=1))
+    assert repeats <= 3, f"{repeats} of 29 rows in the stall repeat the row before"
 
 
 def test_discard_rerecord_and_refusals(link, tmp_path):
