@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from flyinghand.groundstation.autopilot.errors import PolicyError
 from flyinghand.groundstation.dataset.layout import DatasetError
 from flyinghand.groundstation.teleop import HostPadError
 from flyinghand.shared.transport import TransportConfigError
@@ -94,6 +95,55 @@ def _parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("--json", metavar="PATH", help="write the figures as JSON")
 
+    tr_ = sub.add_parser(
+        "train",
+        help="train an ACT policy on a recorded dataset",
+        description="ACT (CVAE + transformer, ResNet-18/GroupNorm backbone) on both camera "
+        "images and the measured EE pose, predicting chunks of commanded EE targets + gripper. "
+        "Validation split by episode; RUN gets best.pt (lowest validation L1), last.pt (for "
+        "--resume), loss.png and train.json.",
+    )
+    tr_.add_argument("--dataset", required=True, metavar="DIR", help="LeRobotDataset v3.0")
+    tr_.add_argument("--out", required=True, metavar="RUN", help="run directory")
+    tr_.add_argument("--config", choices=["paper", "tiny"], default="paper")
+    tr_.add_argument("--steps", type=int, default=25000, help="gradient steps (default 25000)")
+    tr_.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    tr_.add_argument("--batch", type=int, default=None, help="batch size (default: the config's)")
+    tr_.add_argument("--val-fraction", type=float, default=0.1, help="episodes held out")
+    tr_.add_argument("--eval-every", type=int, default=500, help="steps between validations")
+    tr_.add_argument("--seed", type=int, default=0)
+    tr_.add_argument("--resume", action="store_true", help="continue RUN's last checkpoint")
+    tr_.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: half the cores)"
+    )
+    tr_.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    ev = sub.add_parser(
+        "eval",
+        help="fly a trained policy on a task in the twin (lockstep) and score it",
+        description="Trials on seeds S..S+N-1 through the full closed loop (MPC + L1, twin, "
+        "cameras); success rate, per-trial metrics JSON, videos of the first trials.",
+    )
+    ev.add_argument("--policy", required=True, metavar="RUN", help="run directory or .pt file")
+    ev.add_argument("--task", required=True, choices=list(TASKS))
+    ev.add_argument("--trials", type=int, default=50)
+    ev.add_argument("--seed", type=int, default=1000, help="first seed (default 1000: unseen)")
+    ev.add_argument("--out", default=None, metavar="DIR", help="default RUN/eval-TASK-sSEED")
+    ev.add_argument("--videos", type=int, default=3, help="trials to save as MP4")
+    ev.add_argument("--execute", type=int, default=None, help="actions flown per chunk (def. K)")
+    ev.add_argument(
+        "--ensemble",
+        type=float,
+        default=None,
+        metavar="M",
+        help="temporal ensembling with weights exp(-M i) (e.g. 0.01)",
+    )
+    ev.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: half the cores)"
+    )
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ev.add_argument("--json", metavar="PATH", help="write the summary as JSON")
+
     bench = sub.add_parser(
         "bench",
         help="run a benchmark and print its table",
@@ -175,6 +225,20 @@ def _parser() -> argparse.ArgumentParser:
     )
     pil.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     pil.add_argument("--seeds", type=int, default=20, help="seeds per task")
+    pol = bench_sub.add_parser(
+        "policy",
+        help="ACT inference latency per chunk and training steps/s (tiny and paper)",
+        description="Per config: inference per chunk (two 640x480 JPEGs + EE pose -> K "
+        "targets) and training steps/s at the config's batch on synthetic episodes.",
+    )
+    pol.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    pol.add_argument("--configs", default="tiny,paper", help="comma-separated config names")
+    pol.add_argument("--chunks", type=int, default=100, help="inference calls timed (tiny)")
+    pol.add_argument("--train-steps", type=int, default=50, help="training steps timed (tiny)")
+    pol.add_argument("--paper-train-steps", type=int, default=3, help="for paper (slow on CPU)")
+    pol.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: half the cores)"
+    )
     lat = bench_sub.add_parser(
         "latency",
         help="gizmo -> onboard latency and camera capture -> browser latency",
@@ -247,6 +311,18 @@ def main(argv: list[str] | None = None) -> int:
             from flyinghand.groundstation.replay import run_replay
 
             return run_replay(args)
+        if args.command == "train":
+            from flyinghand.groundstation.autopilot.train import run_train
+
+            return run_train(args)
+        if args.command == "eval":
+            from flyinghand.groundstation.autopilot.evaluate import run_eval
+
+            return run_eval(args)
+        if args.command == "bench" and args.bench == "policy":
+            from flyinghand.groundstation.autopilot.bench import run_bench_policy
+
+            return run_bench_policy(args)
         if args.command == "bench" and args.bench == "pilots":
             from flyinghand.groundstation.demos import run_bench_pilots
 
@@ -275,7 +351,14 @@ def main(argv: list[str] | None = None) -> int:
             from flyinghand.onboard.bench.mpc import run_bench_mpc
 
             return run_bench_mpc(args)
-    except (VehicleParamsError, TransportConfigError, HostPadError, DatasetError) as exc:
+    except (
+        VehicleParamsError,
+        TransportConfigError,
+        HostPadError,
+        DatasetError,
+        PolicyError,
+        FileExistsError,
+    ) as exc:
         print(f"flyinghand: error: {exc}", file=sys.stderr)
         return 2
     raise AssertionError(f"unhandled command {args.command}")

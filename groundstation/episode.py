@@ -46,6 +46,8 @@ class EpisodeResult:
     end_reason: str
     frames: int
     metrics: dict[str, float] = field(default_factory=dict)
+    final_ee_pos: tuple[float, ...] = ()
+    """Where the EE ended (m, W), as estimated onboard."""
 
 
 FrameSink = Callable[[Command, TickRecord, msg.VehicleState, dict[str, CameraImage]], None]
@@ -105,7 +107,8 @@ def run_episode(
                 pos, quat, grip = plant.ee_pos, matrix_to_quat(plant.ee_R), plant.gripper
             else:
                 pos, quat, grip = est.ee_pos, matrix_to_quat(est.ee_R), est.gripper
-            obs = Observation(t, pos, quat, grip, task.scene(plant))
+            jpegs = {name: img.jpeg for name, img in latest.items()}
+            obs = Observation(t, pos, quat, grip, task.scene(plant), jpegs)
             cmd = pilot.act(obs)
             seq += 1
             target = msg.EETarget(
@@ -157,6 +160,7 @@ def run_episode(
             end_reason=reason,
             frames=frames,
             metrics=metrics,
+            final_ee_pos=() if est is None else tuple(float(v) for v in est.ee_pos),
         )
     finally:
         service.close()

@@ -129,6 +129,9 @@ class EpisodeRecording:
         )
         self.episode: EpisodeRecorder | None = None
         self.success: bool | None = None
+        self.slots = 0
+        """50 Hz slots between start and stop of every episode kept or discarded so far (the
+        recorder is idle between episodes): what a lossless recording has as rows."""
         self.late_samples = 0
         """50 Hz slots that could not be recorded (each is a row missing): only a stall longer
         than the link's histories (seconds) loses any."""
@@ -305,6 +308,7 @@ class EpisodeRecording:
             while t0 + k * period <= horizon:
                 t = t0 + k * period
                 k += 1
+                self.slots += 1
                 i = bisect_right(commands, t, key=lambda e: e[0])
                 row = self._row_at(t, commands[i - 1][1] if i else None)
                 if row is None:

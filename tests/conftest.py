@@ -93,3 +93,39 @@ def pytest_sessionfinish(session, exitstatus):
     if os.environ.get("CI") == "true" and skipped:
         reporter.write_line(f"CI: {len(skipped)} test(s) skipped; failing the run", red=True)
         session.exitstatus = 1
+
+
+OVERFIT_TASK = "peg_in_hole"
+OVERFIT_SEEDS = (0, 1)
+OVERFIT_STEPS = 1500
+
+
+@pytest.fixture(scope="session")
+def demo_dataset(tmp_path_factory):
+    """Two scripted peg-in-hole demonstrations (seeds 0 and 1, cameras as JPEG)."""
+    from flyinghand.groundstation.demos import generate_demos
+
+    out = tmp_path_factory.mktemp("demos") / "peg"
+    s = generate_demos(
+        OVERFIT_TASK,
+        len(OVERFIT_SEEDS),
+        out,
+        seed=OVERFIT_SEEDS[0],
+        progress=False,
+        image_format="jpeg",
+    )
+    assert s.kept == len(OVERFIT_SEEDS), [r.end_reason for r in s.results]
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_policy_run(demo_dataset, tmp_path_factory):
+    """The ``tiny`` ACT config trained on the two demonstrations (overfit on purpose)."""
+    from flyinghand.groundstation.autopilot.config import named_config
+    from flyinghand.groundstation.autopilot.train import train
+
+    run = tmp_path_factory.mktemp("runs") / "tiny"
+    result = train(
+        demo_dataset, run, named_config("tiny"), OVERFIT_STEPS, progress=False, eval_every=250
+    )
+    return run, result

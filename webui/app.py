@@ -64,6 +64,12 @@ def add_ground_args(p: argparse.ArgumentParser, *, with_connect: bool = True) ->
         "(default: the --record directory)",
     )
     p.add_argument(
+        "--policy",
+        metavar="RUN",
+        help="ACT policy for the Autopilot folder: a training run directory or its .pt "
+        "(filled into the policy field; Load, Preview, Engage there)",
+    )
+    p.add_argument(
         "--host-gamepad",
         action="store_true",
         help="also read a gamepad plugged into this machine (SDL): it drives the target for the "
@@ -117,6 +123,7 @@ def open_station(args: argparse.Namespace, connect: list[str]):
         recording=recording,
         task=args.task,
         playback=args.playback,
+        policy=args.policy,
     )
     stations.append(station)
     station.start()

@@ -22,6 +22,14 @@ from pathlib import Path
 
 import numpy as np
 import viser
+from flyinghand.groundstation.autopilot.handover import (
+    Autopilot,
+    AutopilotError,
+    HandoverConfig,
+    Pose,
+    link_snapshot,
+    pad_touched,
+)
 from flyinghand.groundstation.cockpit import (
     HoldConfirm,
     arm_readiness,
@@ -40,6 +48,7 @@ from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix
 from flyinghand.shared.vehicle import VehicleParams
+from flyinghand.webui.autopilotpanel import AutopilotPanel
 from flyinghand.webui.frametag import FrameTagError, tag_jpeg
 from flyinghand.webui.playback import EpisodePlayback
 from flyinghand.webui.recordpanel import HOTKEYS, RecordControls, RecordPanel
@@ -159,7 +168,9 @@ class GroundStation:
         recording: EpisodeRecording | None = None,
         task: str = "teleop",
         playback: str | Path | None = None,
+        policy: str | Path | None = None,
     ) -> None:
+        """``policy``: the Autopilot folder's policy path to start with (loaded on request)."""
         self.link = link
         self.params = params
         self.lease = ControlLease(token)
@@ -196,6 +207,25 @@ class GroundStation:
         self.history = TelemetryHistory()
         with gui.add_folder("Telemetry", expand_by_default=False):
             self.plots = {key: _add_plot(gui, key) for key in PLOTS}
+        # The ACT autopilot: while engaged it, not the jog, sets the target that is sent.
+        self.autopilot = Autopilot(
+            lambda: link_snapshot(self.link),
+            cfg=HandoverConfig(
+                max_speed=safety.max_ref_speed,
+                max_ang_speed=safety.max_ref_ang_speed,
+                max_dt_s=self.period,
+                workspace=(safety.workspace_lo, safety.workspace_hi),
+            ),
+        )
+        self.autopilot_panel = AutopilotPanel(
+            self.server,
+            self.autopilot,
+            self.lease,
+            policy_path=policy,
+            engage=self.engage_autopilot,
+            disengage=self.hand_back,
+            notify=lambda cid, t, b: self._notify_client(cid, t, b),
+        )
         self._telemetry_seen = -1
         self._next_plot = 0.0
         self._status_seen = 0
@@ -221,11 +251,13 @@ class GroundStation:
         return f"http://{self.host}:{self.port}/?token={self.lease.token}"
 
     def start(self) -> None:
+        self.autopilot.start()
         self._thread.start()
         self._sender.start()
 
     def close(self) -> None:
         self._stop.set()
+        self.autopilot.close()
         for t in (self._thread, self._sender):
             if t.is_alive():
                 t.join(timeout=2.0)
@@ -316,6 +348,11 @@ class GroundStation:
             title, body, auto_close_seconds=5.0, color="red" if error else "blue"
         )
 
+    def _notify_client(self, client_id: int, title: str, body: str) -> None:
+        panel = self.panels.get(client_id)
+        if panel is not None:
+            self._notify(panel, title, body)
+
     def _acquire(self, panel: ClientPanel, *, take_over: bool) -> None:
         before = self.lease.holder
         try:
@@ -332,6 +369,7 @@ class GroundStation:
         except LeaseError as e:
             self._notify(panel, "Refused", str(e))
             return
+        self.hand_back(f"'{request}' pressed")
         if request == "arm":
             why = arm_readiness(*self._state(), True)
             if why is not None:
@@ -366,6 +404,7 @@ class GroundStation:
     def _estop(self, why: str) -> None:
         """Anyone may stop the vehicle: no lease check, sent at once."""
         self.link.send_mode("estop")
+        self.hand_back("e-stop")
         self._log_line(f"sent ESTOP ({why})")
         if self.recording is not None:
             self.recording.event("estop_sent", why)
@@ -389,6 +428,8 @@ class GroundStation:
         except (ValueError, KeyError, TypeError):
             return  # a malformed reading is no input: the target stays where it is
         panel.pad = PadState(axes, buttons, time.monotonic())
+        if self.lease.is_controller(panel.client.client_id) and self._touched(panel.pad):
+            self.hand_back("gamepad")  # at once, not on the UI loop's next tick
         if panel.pad_estop.pressed(self.jog.estop_pressed(panel.pad)):
             self._estop(f"gamepad of browser {panel.client.client_id}")
         if self.record is not None and panel.record is not None:
@@ -415,6 +456,8 @@ class GroundStation:
             g.position = tuple(self.jog.pos)
             g.wxyz = tuple(matrix_to_quat(self.jog.R))
             return
+        # The gizmo was drawn at the autopilot's target (30 Hz): the drag goes on from there.
+        self.hand_back("gizmo")
         with self._lock:
             self.jog.reset(np.array(g.position), quat_to_matrix(np.array(g.wxyz)))
         self.target_ready = True
@@ -435,6 +478,47 @@ class GroundStation:
 
     def _state(self) -> tuple[msg.VehicleState | None, float | None]:
         return self.link.state.latest, _age(self.link.state)  # type: ignore[return-value]
+
+    # --- autopilot -------------------------------------------------------------------------
+    def _touched(self, pad: PadState | None) -> bool:
+        return pad_touched(pad, self.jog.cfg.deadzone)
+
+    def engage_autopilot(self, client_id: int) -> None:
+        """The controlling browser hands the vehicle to the autopilot, from the target it
+        commands now; raises ``AutopilotError`` naming why not."""
+        self.lease.require_controller(client_id, "the autopilot")
+        panel = self.panels.get(client_id)
+        now = time.monotonic()
+        pads = (panel.pad if panel is not None else None, self._host_pad_reading())
+        fresh = [p for p in pads if p is not None and now - p.stamp <= self.jog.cfg.stale_after]
+        if any(self._touched(p) for p in fresh):
+            raise AutopilotError("let go of the gamepad first (touching it takes control back)")
+        if not self.target_ready:
+            raise AutopilotError("no commanded target yet")
+        with self._lock:
+            current = Pose(self.jog.pos.copy(), self.jog.R.copy(), self.jog.gripper)
+        self.autopilot.engage(current)
+        self._autopilot_events()
+
+    def hand_back(self, cause: str) -> None:
+        """Control back to the operator (no-op unless engaged): the jog target continues from
+        the autopilot's last target, so nothing jumps."""
+        last = self.autopilot.disengage(cause)
+        if last is not None:
+            with self._lock:
+                self.jog.reset(last.pos, last.R)
+                self.jog.gripper = last.gripper
+        self._autopilot_events()
+
+    def _host_pad_reading(self) -> PadState | None:
+        return self.host_pad.latest if self.host_pad is not None else None
+
+    def _autopilot_events(self) -> None:
+        """Engagements and hand-backs (the autopilot's own too) to the log and the take."""
+        for event in self.autopilot.pop_events():
+            self._log_line(f"autopilot {event}")
+            if self.recording is not None:
+                self.recording.event("autopilot", event)
 
     # --- loop ------------------------------------------------------------------------------
     def _run(self) -> None:
@@ -460,8 +544,15 @@ class GroundStation:
         """Send the commanded target if a browser holds control; returns its seq (-1: none)."""
         _, age = self._state()
         if self.lease.holder is None or not self.target_ready or link_lost(age):
+            if self.autopilot.engaged:
+                self.hand_back("link lost" if link_lost(age) else "no browser has control")
             return -1
         with self._lock:
+            if self.autopilot.engaged:
+                out = self.autopilot.target(time.monotonic())
+                if out is not None:  # the jog follows: command() is what is sent
+                    self.jog.reset(out.pos, out.R)
+                    self.jog.gripper = out.gripper
             pos, R, grip = self.jog.pos.copy(), self.jog.R.copy(), self.jog.gripper
             return self.link.send_target(
                 tuple(float(v) for v in pos), tuple(float(v) for v in matrix_to_quat(R)), grip
@@ -494,8 +585,12 @@ class GroundStation:
         pad, self.pad_source = choose_pad(
             panel.pad if panel is not None else None, host, now, self.jog.cfg
         )
+        if self.autopilot.engaged and self._touched(pad):
+            self.hand_back(f"gamepad ({self.pad_source})")
+        self._autopilot_events()  # the autopilot's own hand-backs (mode change, policy error)
         with self._lock:
             moved = panel is not None and self.jog.step(pad, now, dt)
+        moved = moved or self.autopilot.engaged  # the gizmo shows the autopilot's target
         if moved:
             g = self.scene.gizmo
             g.position = tuple(self.jog.pos)
@@ -503,6 +598,7 @@ class GroundStation:
         if holder is not None and self.target_ready and not lost:
             self.scene.show_commanded(self.jog.pos)
         self._show_status(state, age, tel)
+        self.autopilot_panel.show()
         self._show_messages()
         for p in list(self.panels.values()):
             ctrl = self.lease.is_controller(p.client.client_id)

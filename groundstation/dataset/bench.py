@@ -156,6 +156,8 @@ def run_bench_recording(args: argparse.Namespace) -> int:
         "episodes": info["episodes"],
         "frames": info["frames"],
         "frames_expected_at_50hz": int(expected),
+        "slots_in_episodes": rec.slots,
+        "frames_missing_in_episodes": rec.slots - info["frames"],
         "late_samples": rec.late_samples,
         "encoder_dropped_frames": 0,  # a drop fails keep() and the check above
         **percentiles(periods, "onboard_period", "ms"),

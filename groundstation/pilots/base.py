@@ -35,6 +35,8 @@ class Observation:
     gripper: float
     scene: Mapping[str, Array] = field(default_factory=dict)
     """Privileged object positions from the simulator (scripted pilots only)."""
+    images: Mapping[str, bytes] = field(default_factory=dict)
+    """Newest JPEG of each camera, by camera name (learned pilots), when cameras render."""
 
 
 class Pilot(ABC):

@@ -1,0 +1,1 @@
+"""ACT autopilot: the paper's EE-centric policy learning (train, evaluate, fly). See README."""

@@ -1,0 +1,140 @@
+"""Training samples from a LeRobotDataset: (both images, measured EE pose) -> the next K
+commanded EE targets.
+
+Every kept episode is loaded into memory once, its camera frames as JPEG at the model's
+resolution (the recorder's own JPEGs when the dataset stores images; decoded from the MP4s and
+re-encoded otherwise), so a 50-episode dataset fits in a few GB and each sample decodes only
+its two frames. Sample t of an episode: images and state at row t; the action chunk is rows
+t .. t+K-1, padded with the last row and masked (``is_pad``) past the episode's end.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+from flyinghand.groundstation.autopilot.features import decode_camera, encode_camera, to_policy
+from flyinghand.groundstation.dataset.layout import (
+    EPISODES_PATH,
+    DatasetError,
+    data_path,
+    read_info,
+    video_path,
+)
+from flyinghand.groundstation.dataset.video import read_frames
+
+ACTION_KEY = "action"
+STATE_KEY = "observation.state"
+
+
+@dataclass
+class Episode:
+    index: int
+    state: np.ndarray
+    """(N, 10) measured EE pose (policy representation)."""
+    action: np.ndarray
+    """(N, 10) commanded EE target."""
+    images: dict[str, list[bytes]]
+    """camera key -> N JPEGs at the model's resolution."""
+
+
+def camera_keys(root: Path) -> list[str]:
+    feats = read_info(root)["features"]
+    return sorted(k for k, f in feats.items() if f["dtype"] in ("video", "image"))
+
+
+def load_episodes(
+    root: str | Path,
+    hw: tuple[int, int],
+    episodes: list[int] | None = None,
+) -> list[Episode]:
+    root = Path(root)
+    if not (root / EPISODES_PATH).exists():
+        raise DatasetError(f"{root} is not a dataset: {EPISODES_PATH} is missing")
+    info = read_info(root)
+    rows = pq.read_table(root / EPISODES_PATH).to_pylist()
+    wanted = [r["episode_index"] for r in rows] if episodes is None else episodes
+    have = {r["episode_index"] for r in rows}
+    missing = sorted(set(wanted) - have)
+    if missing:
+        raise DatasetError(f"episodes {missing} are not in {root}")
+    cams = camera_keys(root)
+    if not cams:
+        raise DatasetError(f"{root} has no camera features: ACT needs images")
+    out = []
+    for idx in wanted:
+        table = pq.read_table(data_path(root, idx))
+        for key in (ACTION_KEY, STATE_KEY):
+            if key not in table.column_names:
+                raise DatasetError(f"{data_path(root, idx)} has no {key} column")
+        action = np.array(table.column(ACTION_KEY).to_pylist(), float)
+        state = np.array(table.column(STATE_KEY).to_pylist(), float)
+        if not (np.all(np.isfinite(action)) and np.all(np.isfinite(state))):
+            raise DatasetError(f"episode {idx}: non-finite action or state values")
+        images = {}
+        for key in cams:
+            if info["features"][key]["dtype"] == "image":
+                blobs = [v["bytes"] for v in table.column(key).to_pylist()]
+                images[key] = (
+                    [encode_camera(decode_camera(b, hw)) for b in blobs]
+                    if hw != (480, 640)
+                    else blobs
+                )
+            else:
+                frames = read_frames(video_path(root, key, idx))
+                if len(frames) != len(action):
+                    raise DatasetError(
+                        f"episode {idx}: {key} has {len(frames)} frames for {len(action)} rows"
+                    )
+                images[key] = [encode_camera(_resize(f, hw)) for f in frames]
+        out.append(Episode(idx, to_policy(state), to_policy(action), images))
+    return out
+
+
+def _resize(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    if rgb.shape[:2] == tuple(hw):
+        return rgb
+    return cv2.resize(rgb, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+
+
+def split_episodes(indices: list[int], val_fraction: float, seed: int) -> tuple[list, list]:
+    """Validation by whole episodes (frames of one episode are near-duplicates: a frame split
+    would validate on the training set). Fewer than 5 episodes: no validation split."""
+    if len(indices) < 5 or val_fraction <= 0:
+        return list(indices), []
+    rng = np.random.default_rng(seed)
+    order = list(rng.permutation(indices))
+    n_val = max(1, round(val_fraction * len(indices)))
+    return sorted(order[n_val:]), sorted(order[:n_val])
+
+
+class ChunkDataset(torch.utils.data.Dataset):
+    """Every row of every episode is a sample."""
+
+    def __init__(self, episodes: list[Episode], chunk: int, hw: tuple[int, int]) -> None:
+        if not episodes:
+            raise ValueError("no episodes to sample from")
+        self.episodes, self.chunk, self.hw = episodes, chunk, hw
+        self.cams = sorted(episodes[0].images)
+        self.index = [(e, t) for e in range(len(episodes)) for t in range(len(episodes[e].action))]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        e, t = self.index[i]
+        ep = self.episodes[e]
+        n = len(ep.action)
+        rows = np.minimum(np.arange(t, t + self.chunk), n - 1)
+        images = np.stack([decode_camera(ep.images[c][t], self.hw) for c in self.cams])
+        return {
+            "images": torch.from_numpy(images).permute(0, 3, 1, 2),  # (C, 3, H, W) uint8
+            "state": torch.as_tensor(ep.state[t], dtype=torch.float32),
+            "actions": torch.as_tensor(ep.action[rows], dtype=torch.float32),
+            "is_pad": torch.as_tensor(np.arange(t, t + self.chunk) >= n),
+        }

@@ -1,0 +1,103 @@
+"""A trained ACT policy: model + its normalisers + config, saved as one checkpoint file.
+
+``ACTPolicy.predict`` takes what flight provides — each camera's JPEG and the measured EE pose
+as [pos, quat, gripper] — and returns the next K targets as [pos, quat, gripper] rows at 50 Hz.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from flyinghand.groundstation.autopilot.config import ACTConfig
+from flyinghand.groundstation.autopilot.errors import PolicyError
+from flyinghand.groundstation.autopilot.features import decode_camera, from_policy, to_policy
+from flyinghand.groundstation.autopilot.model import ACT
+from flyinghand.groundstation.autopilot.normalize import Normalizer, normalize_images
+from flyinghand.groundstation.autopilot.threads import use_threads
+
+BEST = "best.pt"
+LAST = "last.pt"
+FORMAT = "flyinghand-act-1"
+
+
+class ACTPolicy:
+    def __init__(
+        self,
+        model: ACT,
+        cameras: list[str],
+        state_norm: Normalizer,
+        action_norm: Normalizer,
+        meta: dict | None = None,
+    ) -> None:
+        self.model = model.eval()
+        self.cfg: ACTConfig = model.cfg
+        self.cameras = cameras
+        """Camera feature keys (``observation.images.<name>``), in the model's order."""
+        self.state_norm, self.action_norm = state_norm, action_norm
+        self.meta = meta or {}
+
+    @property
+    def camera_names(self) -> list[str]:
+        return [c.rsplit(".", 1)[-1] for c in self.cameras]
+
+    def checkpoint(self, **extra: object) -> dict:
+        return {
+            "format": FORMAT,
+            "config": self.cfg.to_dict(),
+            "cameras": self.cameras,
+            "state_norm": self.state_norm.to_dict(),
+            "action_norm": self.action_norm.to_dict(),
+            "model": self.model.state_dict(),
+            "meta": self.meta,
+            **extra,
+        }
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu", threads: int | None = None) -> ACTPolicy:
+        """From a checkpoint file or a training run's folder (its best checkpoint); sets
+        torch's CPU threads (``threads.use_threads``)."""
+        use_threads(threads)
+        path = Path(path)
+        if path.is_dir():
+            path = path / BEST
+        if not path.is_file():
+            raise PolicyError(f"no policy checkpoint at {path}")
+        try:
+            ck = torch.load(path, map_location=device, weights_only=False)
+        except Exception as exc:
+            raise PolicyError(f"{path} is not a readable checkpoint ({exc})") from exc
+        if not isinstance(ck, dict) or ck.get("format") != FORMAT:
+            raise PolicyError(f"{path} is not a flyinghand ACT checkpoint")
+        cfg = ACTConfig.from_dict(ck["config"])
+        model = ACT(cfg, len(ck["cameras"])).to(device)
+        model.load_state_dict(ck["model"])
+        return cls(
+            model,
+            list(ck["cameras"]),
+            Normalizer.from_dict(ck["state_norm"]),
+            Normalizer.from_dict(ck["action_norm"]),
+            ck.get("meta"),
+        )
+
+    def predict(self, jpegs: dict[str, bytes], state8: np.ndarray) -> np.ndarray:
+        """(K, 8) targets [pos, quat, gripper] from each camera's JPEG (keyed by camera name)
+        and the measured EE pose [pos, quat, gripper]."""
+        return from_policy(self.predict_raw(jpegs, state8))
+
+    @torch.no_grad()
+    def predict_raw(self, jpegs: dict[str, bytes], state8: np.ndarray) -> np.ndarray:
+        """(K, 10) targets in the policy's representation (``features``)."""
+        missing = [n for n in self.camera_names if n not in jpegs]
+        if missing:
+            raise PolicyError(f"no image from camera(s) {missing} for the policy")
+        state8 = np.asarray(state8, float)
+        if state8.shape != (8,) or not np.all(np.isfinite(state8)):
+            raise PolicyError(f"the EE state must be 8 finite numbers, got {state8!r}")
+        images = np.stack([decode_camera(jpegs[n], self.cfg.image_hw) for n in self.camera_names])
+        device = next(self.model.parameters()).device
+        img = normalize_images(torch.from_numpy(images).permute(0, 3, 1, 2)[None].to(device))
+        st = torch.as_tensor(self.state_norm.normalize(to_policy(state8)), dtype=torch.float32)
+        out, _, _ = self.model(img, st[None].to(device))
+        return self.action_norm.unnormalize(out[0].double().cpu().numpy())

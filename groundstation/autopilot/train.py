@@ -1,0 +1,322 @@
+"""``flyinghand train``: fit ACT to recorded episodes.
+
+Validation is split by episode. Every ``eval_every`` steps the validation L1 is measured the
+way the policy flies (z = 0, no dropout, no augmentation) and the best checkpoint so far is
+kept (``best.pt``); ``last.pt`` also holds the optimiser and the loss history, so ``--resume``
+continues a run exactly where it stopped. ``loss.png`` plots the curves; ``train.json`` stores
+the training configuration beside the checkpoints (the ACT config is in each checkpoint too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from flyinghand.groundstation.autopilot.config import ACTConfig, named_config
+from flyinghand.groundstation.autopilot.data import ChunkDataset, load_episodes, split_episodes
+from flyinghand.groundstation.autopilot.model import ACT, act_loss
+from flyinghand.groundstation.autopilot.normalize import Normalizer, normalize_images
+from flyinghand.groundstation.autopilot.policy import BEST, LAST, ACTPolicy, PolicyError
+from flyinghand.groundstation.autopilot.threads import use_threads
+from flyinghand.groundstation.dataset.layout import DatasetError
+
+VAL_SAMPLES = 256
+"""Validation rows (fixed, evenly spread over the validation episodes)."""
+
+
+@dataclass
+class TrainResult:
+    steps: int
+    best_step: int
+    best_loss: float
+    """Validation L1 at the best step, or the training loss there without a split."""
+    final_train_loss: float
+    steps_per_s: float
+    history: dict = field(default_factory=dict)
+
+
+def random_shift(images: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
+    """(B, C, 3, H, W) uint8: each image shifted by up to ``pad`` px (edge padding)."""
+    if pad <= 0:
+        return images
+    b, c, ch, h, w = images.shape
+    flat = images.reshape(b * c, ch, h, w).float()
+    padded = torch.nn.functional.pad(flat, (pad, pad, pad, pad), mode="replicate")
+    dx = torch.randint(0, 2 * pad + 1, (b * c,), generator=gen)
+    dy = torch.randint(0, 2 * pad + 1, (b * c,), generator=gen)
+    out = torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b * c)])
+    return out.reshape(b, c, ch, h, w)
+
+
+def _batch(ds: ChunkDataset, idx, device: str) -> dict[str, torch.Tensor]:
+    items = [ds[int(i)] for i in idx]
+    return {k: torch.stack([it[k] for it in items]).to(device) for k in items[0]}
+
+
+class Trainer:
+    def __init__(
+        self,
+        cfg: ACTConfig,
+        train_ds: ChunkDataset,
+        val_ds: ChunkDataset | None,
+        state_norm: Normalizer,
+        action_norm: Normalizer,
+        device: str,
+        seed: int,
+    ) -> None:
+        torch.manual_seed(seed)
+        self.cfg, self.device = cfg, device
+        self.train_ds, self.val_ds = train_ds, val_ds
+        self.model = ACT(cfg, len(train_ds.cams)).to(device)
+        self.state_norm, self.action_norm = state_norm, action_norm
+        backbone = [p for n, p in self.model.named_parameters() if n.startswith("backbone.")]
+        rest = [p for n, p in self.model.named_parameters() if not n.startswith("backbone.")]
+        self.opt = torch.optim.AdamW(
+            [{"params": rest, "lr": cfg.lr}, {"params": backbone, "lr": cfg.lr_backbone}],
+            weight_decay=cfg.weight_decay,
+        )
+        self.gen = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.step = 0
+        self.history: dict[str, list] = {"step": [], "train": [], "val_step": [], "val": []}
+
+    def _prepare(self, b: dict[str, torch.Tensor], augment: bool) -> tuple:
+        images = b["images"]
+        if augment:
+            images = random_shift(images.cpu(), self.cfg.shift_px, self.gen).to(self.device)
+        return (
+            normalize_images(images),
+            self.state_norm.normalize(b["state"]),
+            self.action_norm.normalize(b["actions"]),
+            b["is_pad"],
+        )
+
+    def train_step(self) -> dict[str, float]:
+        self.model.train()
+        idx = self.rng.integers(0, len(self.train_ds), self.cfg.batch)
+        images, state, actions, is_pad = self._prepare(
+            _batch(self.train_ds, idx, self.device), True
+        )
+        pred, mu, logvar = self.model(images, state, actions, is_pad)
+        loss, parts = act_loss(pred, actions, is_pad, mu, logvar, self.cfg.kl_weight)
+        if not math.isfinite(parts["loss"]):
+            raise FloatingPointError(f"training loss is {parts['loss']} at step {self.step}")
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        self.opt.step()
+        self.step += 1
+        self.history["step"].append(self.step)
+        self.history["train"].append(parts["loss"])
+        return parts
+
+    @torch.no_grad()
+    def validate(self) -> float:
+        """Mean L1 over the validation rows, predicted as in flight (z = 0)."""
+        assert self.val_ds is not None
+        self.model.eval()
+        n = len(self.val_ds)
+        rows = np.unique(np.linspace(0, n - 1, min(VAL_SAMPLES, n)).astype(int))
+        total = count = 0.0
+        for start in range(0, len(rows), 32):
+            images, state, actions, is_pad = self._prepare(
+                _batch(self.val_ds, rows[start : start + 32], self.device), False
+            )
+            pred, _, _ = self.model(images, state)
+            valid = (~is_pad).unsqueeze(-1).float()
+            total += float((torch.abs(pred - actions) * valid).sum())
+            count += float(valid.sum()) * pred.shape[-1]
+        return total / max(count, 1.0)
+
+    def policy(self, meta: dict) -> ACTPolicy:
+        return ACTPolicy(self.model, self.train_ds_cameras, self.state_norm, self.action_norm, meta)
+
+    @property
+    def train_ds_cameras(self) -> list[str]:
+        return list(self.train_ds.cams)
+
+    def save_last(self, path: Path, meta: dict, **extra: object) -> None:
+        ck = self.policy(meta).checkpoint(
+            **extra,
+            optimizer=self.opt.state_dict(),
+            step=self.step,
+            history=self.history,
+            rng=self.rng.bit_generator.state,
+            gen=self.gen.get_state(),
+        )
+        tmp = path.with_suffix(".tmp")
+        torch.save(ck, tmp)
+        tmp.replace(path)
+
+    def restore(self, ck: dict) -> None:
+        self.model.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.step, self.history = int(ck["step"]), ck["history"]
+        self.rng.bit_generator.state = ck["rng"]
+        self.gen.set_state(ck["gen"])
+
+
+def plot_losses(history: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    train = np.asarray(history["train"], float)
+    if len(train):
+        w = max(1, len(train) // 50)
+        smooth = np.convolve(train, np.ones(w) / w, mode="valid")
+        ax.plot(history["step"][w - 1 :], smooth, label=f"train loss (L1 + KL, mean of {w})")
+    if history["val"]:
+        ax.plot(history["val_step"], history["val"], "o-", label="validation L1 (z = 0)")
+    ax.set_xlabel("step")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def train(
+    dataset: str | Path,
+    out: str | Path,
+    cfg: ACTConfig,
+    steps: int,
+    *,
+    device: str = "cpu",
+    val_fraction: float = 0.1,
+    seed: int = 0,
+    resume: bool = False,
+    eval_every: int = 200,
+    progress: bool = True,
+    threads: int | None = None,
+) -> TrainResult:
+    use_threads(threads)
+    dataset, out = Path(dataset), Path(out)
+    if steps <= 0:
+        raise ValueError(f"--steps must be positive, got {steps}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(
+            f"--device cuda: no CUDA device here (this torch build: {torch.__version__})"
+        )
+    last = out / LAST
+    if last.exists() and not resume:
+        raise FileExistsError(
+            f"{out} already holds a training run: pass --resume to continue "
+            "it, or choose another --out"
+        )
+    episodes = load_episodes(dataset, cfg.image_hw)
+    if not episodes:
+        raise DatasetError(f"{dataset} holds no episodes")
+    train_idx, val_idx = split_episodes([e.index for e in episodes], val_fraction, seed)
+    by_index = {e.index: e for e in episodes}
+    train_eps = [by_index[i] for i in train_idx]
+    state_norm = Normalizer.fit(np.concatenate([e.state for e in train_eps]), cfg.std_floor)
+    action_norm = Normalizer.fit(np.concatenate([e.action for e in train_eps]), cfg.std_floor)
+    train_ds = ChunkDataset(train_eps, cfg.chunk, cfg.image_hw)
+    val_ds = (
+        ChunkDataset([by_index[i] for i in val_idx], cfg.chunk, cfg.image_hw) if val_idx else None
+    )
+    trainer = Trainer(cfg, train_ds, val_ds, state_norm, action_norm, device, seed)
+    meta = {
+        "dataset": str(dataset.resolve()),
+        "train_episodes": train_idx,
+        "val_episodes": val_idx,
+        "seed": seed,
+    }
+    best_loss, best_step = math.inf, 0
+    if resume and last.exists():
+        ck = torch.load(last, map_location=device, weights_only=False)
+        if ck["config"] != cfg.to_dict():
+            raise PolicyError(
+                f"{last} was trained with config {ck['config']['name']!r} "
+                "and other settings: resume it with the same --config"
+            )
+        trainer.restore(ck)
+        best_loss, best_step = ck.get("best_loss", math.inf), ck.get("best_step", 0)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "train.json").write_text(
+        json.dumps(
+            {
+                "config": cfg.to_dict(),
+                "steps": steps,
+                "device": device,
+                "val_fraction": val_fraction,
+                **meta,
+            },
+            indent=2,
+        )
+    )
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=steps,
+        initial=trainer.step,
+        disable=not progress,
+        unit="step",
+        desc=f"train {cfg.name}",
+    )
+    t0, s0 = time.perf_counter(), trainer.step
+    recent: list[float] = []
+    try:
+        while trainer.step < steps:
+            parts = trainer.train_step()
+            recent = [*recent, parts["loss"]][-50:]
+            bar.update(1)
+            bar.set_postfix(loss=f"{np.mean(recent):.4f}", best=f"{best_loss:.4f}")
+            if trainer.step % eval_every == 0 or trainer.step == steps:
+                score = trainer.validate() if val_ds is not None else float(np.mean(recent))
+                if val_ds is not None:
+                    trainer.history["val_step"].append(trainer.step)
+                    trainer.history["val"].append(score)
+                if score < best_loss:
+                    best_loss, best_step = score, trainer.step
+                    pol = trainer.policy(meta | {"step": trainer.step, "score": score})
+                    torch.save(pol.checkpoint(), out / BEST)
+                trainer.save_last(last, meta, best_loss=best_loss, best_step=best_step)
+                plot_losses(trainer.history, out / "loss.png")
+    finally:
+        bar.close()
+    rate = (trainer.step - s0) / max(time.perf_counter() - t0, 1e-9)
+    (out / "history.json").write_text(json.dumps(trainer.history))
+    return TrainResult(
+        trainer.step,
+        best_step,
+        best_loss,
+        float(np.mean(recent)) if recent else math.nan,
+        rate,
+        trainer.history,
+    )
+
+
+def run_train(args: argparse.Namespace) -> int:
+    cfg = named_config(args.config, **({"batch": args.batch} if args.batch else {}))
+    res = train(
+        args.dataset,
+        args.out,
+        cfg,
+        args.steps,
+        device=args.device,
+        val_fraction=args.val_fraction,
+        seed=args.seed,
+        resume=args.resume,
+        eval_every=args.eval_every,
+        progress=not args.no_progress,
+        threads=args.threads,
+    )
+    what = "validation L1" if res.history.get("val") else "training loss (no validation split)"
+    print(
+        f"trained {res.steps} steps ({res.steps_per_s:.2f} steps/s); best {what} "
+        f"{res.best_loss:.4f} at step {res.best_step}; final training loss "
+        f"{res.final_train_loss:.4f}"
+    )
+    print(f"policy: {Path(args.out) / BEST}   curves: {Path(args.out) / 'loss.png'}")
+    return 0

@@ -1,0 +1,224 @@
+"""ACT: shapes and masking, normalisation and rotation round trips, the tiny config
+overfitting two recorded demonstrations (and flying them again in the twin), checkpoints
+in a fresh process, and the train / eval / bench commands."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from conftest import OVERFIT_SEEDS, OVERFIT_TASK
+from flyinghand.groundstation.autopilot.config import ACTConfig, named_config
+from flyinghand.groundstation.autopilot.features import from_policy, to_policy
+from flyinghand.groundstation.autopilot.model import ACT, act_loss
+from flyinghand.groundstation.autopilot.normalize import Normalizer
+from flyinghand.groundstation.autopilot.policy import ACTPolicy
+from flyinghand.groundstation.cli import main
+from flyinghand.shared.rotations import quat_to_matrix
+
+TINY = named_config("tiny")
+OVERFIT_LOSS = 0.1
+"""Training loss (L1 + 10 KL, normalised units) the tiny config must reach on two episodes."""
+
+
+def _inputs(cfg: ACTConfig, b: int = 3):
+    torch.manual_seed(0)
+    images = torch.randn(b, 2, 3, *cfg.image_hw)
+    state = torch.randn(b, 10)
+    actions = torch.randn(b, cfg.chunk, 10)
+    is_pad = torch.zeros(b, cfg.chunk, dtype=torch.bool)
+    is_pad[0, -5:] = True
+    return images, state, actions, is_pad
+
+
+def test_shapes_and_padding_mask():
+    model = ACT(TINY, cameras=2).eval()
+    images, state, actions, is_pad = _inputs(TINY)
+    pred, mu, logvar = model(images, state, actions, is_pad)
+    assert pred.shape == (3, TINY.chunk, 10) and mu.shape == logvar.shape == (3, TINY.latent)
+    inference, none_mu, _ = model(images, state)
+    assert inference.shape == (3, TINY.chunk, 10) and none_mu is None
+    # Padded steps change neither the posterior nor the loss.
+    scrambled = actions.clone()
+    scrambled[0, -5:] += 100.0
+    mu2, _ = model.encode_latent(state, scrambled, is_pad)
+    assert torch.allclose(mu, mu2, atol=1e-5) and not torch.allclose(
+        mu[0], model.encode_latent(state, scrambled, torch.zeros_like(is_pad))[0][0]
+    )
+    loss, parts = act_loss(pred, actions, is_pad, mu, logvar, TINY.kl_weight)
+    loss2, _ = act_loss(pred, scrambled, is_pad, mu, logvar, TINY.kl_weight)
+    assert torch.isclose(loss, loss2) and parts["kl"] >= 0
+    unmasked, _ = act_loss(pred, scrambled, torch.zeros_like(is_pad), mu, logvar, 10.0)
+    assert unmasked > loss + 0.1
+
+
+def test_paper_config_is_the_papers_model():
+    cfg = named_config("paper")
+    assert (cfg.hidden, cfg.feedforward, cfg.heads, cfg.encoder_layers) == (512, 3200, 8, 4)
+    assert (cfg.chunk, cfg.latent, cfg.kl_weight, cfg.image_hw) == (100, 32, 10.0, (480, 640))
+    n = sum(p.numel() for p in ACT(cfg, cameras=2).parameters())
+    assert 45e6 < n < 60e6  # ACT is ~52 M parameters with ResNet-18
+    with pytest.raises(ValueError, match="unknown ACT config 'huge'"):
+        named_config("huge")
+
+
+def test_normalisation_round_trips_and_floors_the_std():
+    rng = np.random.default_rng(0)
+    x = rng.normal([1.0, -2.0, 0.5], [0.3, 2.0, 0.0], size=(500, 3))  # a constant last dim
+    norm = Normalizer.fit(x, std_floor=1e-2)
+    assert norm.std[2] == pytest.approx(1e-2)
+    assert np.allclose(norm.unnormalize(norm.normalize(x)), x)
+    t = torch.as_tensor(x, dtype=torch.float64)
+    assert torch.allclose(norm.unnormalize(norm.normalize(t)), t)
+    assert np.allclose(Normalizer.from_dict(norm.to_dict()).mean, norm.mean)
+    with pytest.raises(ValueError, match="non-finite"):
+        Normalizer.fit(np.array([[np.nan, 1.0]]), 1e-2)
+
+
+def test_rotation_representation_round_trips():
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    v = np.concatenate([rng.normal(size=(50, 3)), q, rng.uniform(0, 1, (50, 1))], axis=1)
+    back = from_policy(to_policy(v))
+    assert np.allclose(back[:, :3], v[:, :3]) and np.allclose(back[:, 7], v[:, 7])
+    for a, b in zip(back[:, 3:7], v[:, 3:7], strict=True):
+        assert np.allclose(quat_to_matrix(a), quat_to_matrix(b), atol=1e-9)  # q and -q alike
+    # Any 6 numbers decode to a rotation (what an imperfect network outputs).
+    noisy = to_policy(v) + rng.normal(0, 0.2, (50, 10))
+    for r in from_policy(noisy)[:, 3:7]:
+        assert np.isclose(np.linalg.norm(r), 1.0)
+
+
+def test_tiny_config_overfits_two_demos(tiny_policy_run):
+    run, result = tiny_policy_run
+    assert result.final_train_loss < OVERFIT_LOSS, result.final_train_loss
+    assert result.history["train"][0] > 10 * result.final_train_loss
+    assert (run / "best.pt").is_file() and (run / "loss.png").stat().st_size > 10_000
+    stored = json.loads((run / "train.json").read_text())
+    assert stored["config"]["name"] == "tiny" and stored["val_episodes"] == []
+
+
+def test_the_overfit_policy_flies_its_demo_to_the_demos_final_pose(tiny_policy_run, demo_dataset):
+    """Closed loop in the twin on the demo's own seed: the policy's own predictions (images
+    and measured pose in, chunks out) bring the EE to where the demonstration ended."""
+    from flyinghand.groundstation.autopilot.evaluate import evaluate
+    from flyinghand.groundstation.replay import load_episode
+
+    run, _ = tiny_policy_run
+    policy = ACTPolicy.load(run)
+    demo = load_episode(demo_dataset, 0)
+    results = evaluate(
+        policy, OVERFIT_TASK, 1, seed=OVERFIT_SEEDS[0], out=run / "e", videos=1, progress=False
+    )
+    final_gap = np.linalg.norm(np.array(results[0].final_ee_pos) - demo.state[-1, :3])
+    assert final_gap < 0.03, f"final EE {final_gap * 100:.1f} cm from the demo's"
+    assert results[0].frames > 100 and (run / "e" / "trials.json").exists()
+    assert (run / "e" / f"trial-{OVERFIT_SEEDS[0]:04d}.mp4").stat().st_size > 10_000
+
+
+def test_checkpoint_loads_in_a_fresh_process(tiny_policy_run, demo_dataset):
+    import pyarrow.parquet as pq
+    from flyinghand.groundstation.dataset.layout import data_path
+
+    run, _ = tiny_policy_run
+    row = pq.read_table(data_path(demo_dataset, 0)).slice(40, 1).to_pylist()[0]
+    jpegs = {
+        k.rsplit(".", 1)[-1]: v["bytes"]
+        for k, v in row.items()
+        if k.startswith("observation.images")
+    }
+    state = np.array(row["observation.state"])
+    here = ACTPolicy.load(run).predict(jpegs, state)
+    np.savez(
+        run / "probe.npz",
+        state=state,
+        **{f"jpeg_{k}": np.frombuffer(v, np.uint8) for k, v in jpegs.items()},
+    )
+    code = (
+        "import sys, numpy as np\n"
+        "from flyinghand.groundstation.autopilot.policy import ACTPolicy\n"
+        "d = np.load(sys.argv[2])\n"
+        "jpegs = {k[5:]: d[k].tobytes() for k in d.files if k.startswith('jpeg_')}\n"
+        "np.save(sys.argv[3], ACTPolicy.load(sys.argv[1]).predict(jpegs, d['state']))\n"
+    )
+    subprocess.run(
+        [sys.executable, "-c", code, str(run), str(run / "probe.npz"), str(run / "there.npy")],
+        check=True,
+        timeout=120,
+    )
+    there = np.load(run / "there.npy")
+    assert here.shape == (TINY.chunk, 8) and np.allclose(here, there, atol=1e-6)
+    # The first predicted target is near the demo's own next command (it was trained on it).
+    assert np.linalg.norm(here[0, :3] - np.array(row["action"])[:3]) < 0.05
+
+
+def test_train_command_resumes_and_refuses_to_overwrite(demo_dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    args = [
+        "train",
+        "--dataset",
+        str(demo_dataset),
+        "--out",
+        str(run),
+        "--config",
+        "tiny",
+        "--eval-every",
+        "5",
+        "--no-progress",
+    ]
+    assert main([*args, "--steps", "10"]) == 0
+    assert "trained 10 steps" in capsys.readouterr().out
+    assert main([*args, "--steps", "10"]) == 2
+    assert "already holds a training run" in capsys.readouterr().err
+    assert main([*args, "--steps", "15", "--resume"]) == 0
+    out = capsys.readouterr().out
+    assert "trained 15 steps" in out
+    history = json.loads((run / "history.json").read_text())
+    assert history["step"] == list(range(1, 16))  # continued, not restarted
+    assert (
+        main(
+            [
+                "train",
+                "--dataset",
+                str(tmp_path / "nope"),
+                "--out",
+                str(tmp_path / "r2"),
+                "--config",
+                "tiny",
+                "--steps",
+                "1",
+            ]
+        )
+        == 2
+    )
+    assert "is not a dataset" in capsys.readouterr().err
+    assert main(["eval", "--policy", str(tmp_path / "nope"), "--task", "peg_in_hole"]) == 2
+    assert "no policy checkpoint" in capsys.readouterr().err
+
+
+def test_bench_policy_prints_a_table_and_writes_json(tmp_path, capsys):
+    path = tmp_path / "policy.json"
+    assert (
+        main(
+            [
+                "bench",
+                "policy",
+                "--configs",
+                "tiny",
+                "--chunks",
+                "5",
+                "--train-steps",
+                "3",
+                "--json",
+                str(path),
+            ]
+        )
+        == 0
+    )
+    assert "tiny_inference_ms_p99" in capsys.readouterr().out
+    figures = json.loads(path.read_text())
+    assert 0 < figures["tiny_inference_ms_p50"] <= figures["tiny_inference_ms_p99"]
+    assert figures["tiny_train_steps_per_s"] > 0
