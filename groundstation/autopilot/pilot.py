@@ -36,6 +36,9 @@ class ACTPilot(Pilot):
         self._cmd: Command | None = None
 
     def act(self, obs: Observation) -> Command:
+        if any(n not in obs.images for n in self.policy.camera_names):
+            # Before the cameras' first frames: hold where the EE is, start the plan later.
+            return command(obs.ee_pos, obs.ee_quat, obs.gripper)
         if self.calls % TICKS_PER_ACTION == 0 or self._cmd is None:
             self.step += 1
             self._cmd = self._next(obs)

@@ -30,6 +30,8 @@ pytestmark = pytest.mark.skipif(
     shutil.which(CHROMIUM) is None, reason=f"{CHROMIUM} missing (apt-get install chromium)"
 )
 
+T0 = time.monotonic()
+MARKS = {}
 FAKE_PAD = """
 window.__pad = {axes: [0, 0, 0, 0], buttons: new Array(17).fill(false)};
 navigator.getGamepads = () => [{
@@ -130,13 +132,18 @@ def test_autopilot_flies_and_a_gamepad_touch_hands_back(browser, autopilot_fligh
     page = ctx.new_page()
     page.goto(station.url + "&fixedDpr=0.5")
     page.get_by_text("you have control").wait_for(timeout=30_000)
+    MARKS["page"] = time.monotonic()
     panel = next(iter(station.panels.values()))
     wait_for(lambda: panel.pad is not None, 10, "the page's gamepad readings")
     wait_for(lambda: {"base", "ee"} <= set(link.cameras), 30, "both cameras")
 
     # The policy field is filled from --policy; Load reads it.
     assert panel_ui.path.value == run_dir
+    MARKS["load"] = time.monotonic()
     _click_until(page, "Load policy", lambda: ap.policy is not None, 90, "the policy loaded")
+    MARKS["loaded"] = time.monotonic()
+    time.sleep(10)
+    MARKS["waited"] = time.monotonic()
     assert ap.policy.camera_names == ["base", "ee"]
     page.get_by_text("loaded").first.wait_for(timeout=10_000)
 
@@ -148,6 +155,7 @@ def test_autopilot_flies_and_a_gamepad_touch_hands_back(browser, autopilot_fligh
     assert not ap.engaged
 
     # Preview: the predicted chunk drawn as a ghost trajectory before engaging.
+    MARKS["preview"] = time.monotonic()
     page.get_by_label("Preview plan").check()
     wait_for(lambda: ap.latest_chunk() is not None, 30, "a preview chunk")
     chunk = ap.latest_chunk()
@@ -159,17 +167,23 @@ def test_autopilot_flies_and_a_gamepad_touch_hands_back(browser, autopilot_fligh
     assert np.all(np.linalg.norm(ghost[:, 0] - ghost[0, 0], axis=1) < 1.0)  # near, not garbage
     page.get_by_text("inference").first.wait_for(timeout=10_000)
 
+    MARKS["track"] = time.monotonic()
     _click_until(
         page, "Track target", lambda: link.state.latest.mode is Mode.TRACKING, 20, "TRACKING"
     )
     rec = station.recording
+    MARKS["tracking"] = time.monotonic()
     _click_until(page, "Start (R)", lambda: rec.recording, 20, "recording")
+    MARKS["recording"] = time.monotonic()
     statuses_before = link.status_total
     start_ee = np.array(link.state.latest.ee_pos)
     try:
         _click_until(page, "Engage autopilot", lambda: ap.engaged, 20, "the autopilot engaged")
     except AssertionError:
         print("notice:", panel.notice.content, "log:", station._log[-8:], ap.status())
+        ts = [x[0] for x in sent]
+        gaps = [(round(b - T0, 3), round(b - a, 3)) for a, b in zip(ts, ts[1:]) if b - a > 0.08]
+        print("GAPS", gaps, "marks", {k: round(v - T0, 3) for k, v in MARKS.items()})
         raise
     n_engaged = len(sent)
 
@@ -178,9 +192,9 @@ def test_autopilot_flies_and_a_gamepad_touch_hands_back(browser, autopilot_fligh
         return float(np.linalg.norm(np.array(link.state.latest.ee_pos) - start_ee))
 
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 12:
+    while time.monotonic() - t0 < 10:
         st = link.state.latest
-        print(f"t={time.monotonic()-t0:5.2f} ee={np.round(st.ee_pos,3)} ref={np.round(st.ee_target_pos,3)} sent={np.round(sent[-1][1],3)} eng={ap.engaged} mode={st.mode}")
+        print(f"t={time.monotonic()-t0:5.2f} ee={np.round(st.ee_pos,3)} ref={np.round(st.ee_target_pos,3)} sent={np.round(sent[-1][1],3)} eng={ap.engaged} mode={st.mode} {ap.status()}")
         time.sleep(0.5)
     print("start_ee", start_ee, "start target", sent[n_engaged-1][1])
     wait_for(lambda: moved() > 0.02, 45, "the EE moved > 2 cm by the autopilot")
