@@ -114,6 +114,9 @@ def _parser() -> argparse.ArgumentParser:
     tr_.add_argument("--seed", type=int, default=0)
     tr_.add_argument("--resume", action="store_true", help="continue RUN's last checkpoint")
     tr_.add_argument(
+        "--workers", type=int, default=0, help="DataLoader processes decoding images (GPU: 4-8)"
+    )
+    tr_.add_argument(
         "--threads", type=int, default=None, help="torch CPU threads (default: half the cores)"
     )
     tr_.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -69,9 +69,31 @@ class Trainer:
         action_norm: Normalizer,
         device: str,
         seed: int,
+        workers: int = 0,
     ) -> None:
+        """``workers`` > 0 decodes batches in that many DataLoader processes (a GPU outruns one
+        thread decoding 640x480 JPEGs); 0 decodes in this thread, reproducibly (resume
+        continues the exact sample sequence)."""
         torch.manual_seed(seed)
         self.cfg, self.device = cfg, device
+        self._loader = None
+        if workers > 0:
+            sampler = torch.utils.data.RandomSampler(
+                train_ds,
+                replacement=True,
+                num_samples=2**31 - 1,
+                generator=torch.Generator().manual_seed(seed),
+            )
+            self._loader = iter(
+                torch.utils.data.DataLoader(
+                    train_ds,
+                    batch_size=cfg.batch,
+                    sampler=sampler,
+                    num_workers=workers,
+                    persistent_workers=True,
+                    pin_memory=device == "cuda",
+                )
+            )
         self.train_ds, self.val_ds = train_ds, val_ds
         self.model = ACT(cfg, len(train_ds.cams)).to(device)
         self.state_norm, self.action_norm = state_norm, action_norm
@@ -99,10 +121,12 @@ class Trainer:
 
     def train_step(self) -> dict[str, float]:
         self.model.train()
-        idx = self.rng.integers(0, len(self.train_ds), self.cfg.batch)
-        images, state, actions, is_pad = self._prepare(
-            _batch(self.train_ds, idx, self.device), True
-        )
+        if self._loader is not None:
+            batch = {k: v.to(self.device, non_blocking=True) for k, v in next(self._loader).items()}
+        else:
+            idx = self.rng.integers(0, len(self.train_ds), self.cfg.batch)
+            batch = _batch(self.train_ds, idx, self.device)
+        images, state, actions, is_pad = self._prepare(batch, True)
         pred, mu, logvar = self.model(images, state, actions, is_pad)
         loss, parts = act_loss(pred, actions, is_pad, mu, logvar, self.cfg.kl_weight)
         if not math.isfinite(parts["loss"]):
@@ -198,6 +222,7 @@ def train(
     eval_every: int = 200,
     progress: bool = True,
     threads: int | None = None,
+    workers: int = 0,
 ) -> TrainResult:
     use_threads(threads)
     dataset, out = Path(dataset), Path(out)
@@ -225,7 +250,7 @@ def train(
     val_ds = (
         ChunkDataset([by_index[i] for i in val_idx], cfg.chunk, cfg.image_hw) if val_idx else None
     )
-    trainer = Trainer(cfg, train_ds, val_ds, state_norm, action_norm, device, seed)
+    trainer = Trainer(cfg, train_ds, val_ds, state_norm, action_norm, device, seed, workers)
     meta = {
         "dataset": str(dataset.resolve()),
         "train_episodes": train_idx,
@@ -311,6 +336,7 @@ def run_train(args: argparse.Namespace) -> int:
         eval_every=args.eval_every,
         progress=not args.no_progress,
         threads=args.threads,
+        workers=args.workers,
     )
     what = "validation L1" if res.history.get("val") else "training loss (no validation split)"
     print(
