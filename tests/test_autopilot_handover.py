@@ -185,14 +185,22 @@ def test_chunk_actions_at_50_hz_then_the_last_held_until_the_next_chunk():
         for i in range(k):
             clock.t = t_obs + i / ACTION_HZ + 0.001
             assert ap.target().pos[0] == pytest.approx(rows[i, 0])
-        for i in range(k, k + 5):  # used up: the next query is under way, the last row held
+        clock.t = t_obs + k / ACTION_HZ + 0.001  # used up: the last row held, the next asked
+        assert ap.target().pos[0] == pytest.approx(rows[-1, 0])
+        wait_until(lambda: len(policy.threads) == 2)  # queried when used up, not before
+        t_obs2 = clock.t  # what the worker read before calling the (gated) policy
+        for i in range(k + 1, k + 5):  # the query is under way: the last row is still held
             clock.t = t_obs + i / ACTION_HZ + 0.001
             assert ap.target().pos[0] == pytest.approx(rows[-1, 0])
-        wait_until(lambda: len(policy.threads) == 2)  # queried when used up, not before
         policy.gate.set()
         wait_until(lambda: ap.latest_chunk().number == 2)
-        clock.t = ap.latest_chunk().t_obs + 0.015  # (time for the limiter's 9 mm step back)
-        assert ap.target().pos[0] == pytest.approx(rows[0, 0])  # the new chunk's first row
+        assert ap.latest_chunk().t_obs == t_obs2
+        # The new chunk's row 0 belongs to its observation, 4 steps ago: the row for now is 4
+        # (5 mm back from the held row, inside one period's 33 mm).
+        clock.t += 0.015
+        i2 = int((clock.t - t_obs2) * ACTION_HZ)
+        assert i2 == 4
+        assert ap.target().pos[0] == pytest.approx(rows[i2, 0])
 
 
 def test_disengage_returns_the_last_target_sent():

@@ -9,7 +9,7 @@ station decides when the operator's touch takes control back.
 
 from __future__ import annotations
 
-import os
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -32,14 +32,18 @@ def _segments(points: np.ndarray) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
+def _import_torch() -> None:
+    import flyinghand.groundstation.autopilot.policy  # noqa: F401  (imports torch)
+
+
 def load_policy(path: str):
     """``ACTPolicy.load``, imported only now: a station without an autopilot never imports
-    torch. Inference gets half this machine's cores: under ``flyinghand sim`` the onboard loop
-    and the twin's renderer share it."""
-    import torch
+    torch. Inference gets half this machine's cores (``threads``): under ``flyinghand sim``
+    the onboard loop and the twin's renderer share it."""
     from flyinghand.groundstation.autopilot.policy import ACTPolicy
+    from flyinghand.groundstation.autopilot.threads import use_threads
 
-    torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))
+    use_threads()
     return ACTPolicy.load(path)
 
 
@@ -73,6 +77,11 @@ class AutopilotPanel:
             "/autopilot/plan", _segments(np.zeros((2, 3))), colors=GHOST, thickness=0.012
         )
         self.ghost.visible = False
+        if policy_path is not None:
+            # Importing torch holds the GIL for a second or more: done now, before anything
+            # flies, not at Load while tracking (the target sender would miss the onboard
+            # target timeout and the vehicle would hold).
+            threading.Thread(target=_import_torch, name="import-torch", daemon=True).start()
         self._ghost_chunk = -1
         self.last_result = ""
         self.load_button.on_click(lambda e: self._guarded(e.client_id, "load", self.load))

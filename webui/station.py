@@ -118,13 +118,17 @@ _BROWSER_GLUE = """
     }, true);
   }
   window.__fhGlue.keys = %(keys)s;  // key -> button
+  window.__fhGlue.anyKey = "%(any_key)s";
   if (!window.__fhKeys) {
     window.__fhKeys = true;
     window.addEventListener("keydown", (e) => {
       const target = e.target && e.target.tagName;
       if (e.key !== "Escape" && (target === "INPUT" || target === "TEXTAREA")) return;
       const uuid = window.__fhGlue.keys[e.key.length === 1 ? e.key.toLowerCase() : e.key];
+      // Any other key is operator input too (it hands the vehicle back from the autopilot);
+      // stamped, as the field fires only on a change.
       if (uuid) send(uuid, true);
+      else if (!e.repeat) send(window.__fhGlue.anyKey, `${e.key}@${performance.now()}`);
     });
   }
 })();
@@ -301,6 +305,7 @@ class GroundStation:
         if self.record is not None:
             record = self.record.add(g, client.client_id, lambda t, b: self._notify(panel, t, b))
         pad_field = g.add_text("gamepad", initial_value="", visible=False)
+        key_field = g.add_text("key pressed", initial_value="", visible=False)
         panel = ClientPanel(
             client, role, readiness, token, pad_field, estop, notice,
             images, camera_line, frames_fields,
@@ -319,11 +324,13 @@ class GroundStation:
             panel.holds[request] = HoldConfirm(hold_s=1.0, hz=10.0)
             buttons[request].on_hold(lambda _, r=request: self._held(panel, r), callback_hz=10.0)
         pad_field.on_update(lambda _: self._on_pad(panel))
+        key_field.on_update(lambda _: self._on_key(panel, key_field.value))
         for name, f in frames_fields.items():
             f.on_update(lambda _, n=name: self._on_frame_shown(panel, n))
         glue = _BROWSER_GLUE % {
             "token": token._impl.uuid,
             "pad": pad_field._impl.uuid,
+            "any_key": key_field._impl.uuid,
             "estop": estop._impl.uuid,
             "frames": json.dumps({n: f._impl.uuid for n, f in frames_fields.items()}),
             "keys": json.dumps(
@@ -439,6 +446,13 @@ class GroundStation:
                 panel.pad,
                 lambda t, b: self._notify(panel, t, b),
             )
+
+    def _on_key(self, panel: ClientPanel, value: str) -> None:
+        """A key without a button of its own (the recording hotkeys and Esc have theirs):
+        operator input, so the controlling browser's takes the vehicle back."""
+        key = value.rpartition("@")[0][:20]
+        if key and self.lease.is_controller(panel.client.client_id):
+            self.hand_back(f"key {key!r}")
 
     def _on_frame_shown(self, panel: ClientPanel, field: str) -> None:
         try:

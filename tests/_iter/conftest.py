@@ -1,6 +1,0 @@
-import pytest
-from pathlib import Path
-
-@pytest.fixture(scope="session")
-def tiny_policy_run():
-    return Path("/tmp/fh/run"), None
