@@ -1,10 +1,13 @@
 """Offscreen rendering of the twin's cameras, JPEG encoded.
 
 Each capture renders from a snapshot of the plant's positions into the renderer's own MjData,
-so the physics never waits for it. With ``separate_process=True`` (realtime) the renderer runs
-in its own process: MuJoCo's renderer and the JPEG encoder hold the GIL, and in a thread they
-stalled the 100 Hz loop by tens of milliseconds. A capture requested while the previous one
-is still rendering is skipped, so frames never back up. ``separate_process=False`` (lockstep)
+so the physics never waits for it. With ``separate_process=True`` (realtime) each camera's
+renderer runs in a process of its own: MuJoCo's renderer and the JPEG encoder hold the GIL, and
+in a thread they stalled the 100 Hz loop by tens of milliseconds; and one process rendering
+both 640x480 cameras one after the other (~25 ms, more under load) missed every other 30 Hz
+slot (20 frames/s), where two render side by side on two cores. A capture requested while the
+previous one is still rendering is skipped, so frames never back up; both cameras are always
+captured at the same state. ``separate_process=False`` (lockstep)
 renders inline, deterministically. Needs MUJOCO_GL=egl (or osmesa) with no display.
 """
 
@@ -118,6 +121,15 @@ def _render_process(
     renderer.close()
 
 
+@dataclass
+class _Worker:
+    """One camera's render process."""
+
+    proc: mp.process.BaseProcess
+    conn: Connection
+    busy: bool = False
+
+
 class CameraRig:
     def __init__(
         self,
@@ -132,33 +144,36 @@ class CameraRig:
         self.cameras = cameras
         self._seq = 0
         self._latest: dict[str, CameraImage] = {}
-        self._busy = False
         self._capture_unix = -1.0
         """Wall-clock time of the capture in flight (one at a time)."""
         self.render_ms: list[float] = []
         self._inline: _Renderer | None = None
-        self._proc: mp.process.BaseProcess | None = None
-        self._conn: Connection | None = None
+        self._workers: list[_Worker] = []
         if not separate_process:
             self._inline = _Renderer(xml, cameras, jpeg_quality)
             return
         ctx = mp.get_context("spawn")  # never fork a process that holds Zenoh or GL state
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(
-            target=_render_process,
-            args=(child, xml, cameras, jpeg_quality, niceness),
-            daemon=True,
-            name="twin-cameras",
-        )
-        self._proc.start()
-        child.close()
-        if not self._conn.poll(start_timeout_s):
-            self.close()
-            raise CameraError(f"camera process did not start within {start_timeout_s} s")
-        hello = self._conn.recv()
-        if hello != "ready":
-            self.close()
-            raise CameraError(f"camera process failed to start: {hello}")
+        for cam in cameras:
+            conn, child = ctx.Pipe()
+            proc = ctx.Process(
+                target=_render_process,
+                args=(child, xml, (cam,), jpeg_quality, niceness),
+                daemon=True,
+                name=f"twin-camera-{cam.name}",
+            )
+            proc.start()
+            child.close()
+            self._workers.append(_Worker(proc, conn))
+        for cam, w in zip(cameras, self._workers, strict=True):
+            if not w.conn.poll(start_timeout_s):
+                self.close()
+                raise CameraError(
+                    f"camera process {cam.name!r} did not start within {start_timeout_s} s"
+                )
+            hello = w.conn.recv()
+            if hello != "ready":
+                self.close()
+                raise CameraError(f"camera process {cam.name!r} failed to start: {hello}")
 
     def _store(self, frames: list[RenderedFrame]) -> None:
         for f in frames:
@@ -169,18 +184,16 @@ class CameraRig:
             )
 
     def _collect(self) -> None:
-        conn = self._conn
-        if conn is None:
-            return
-        while conn.poll():
-            try:
-                result = conn.recv()
-            except (EOFError, OSError) as exc:
-                raise CameraError("camera process died") from exc
-            self._busy = False
-            if isinstance(result, str):
-                raise CameraError(f"camera process: {result}")
-            self._store(result)
+        for w in self._workers:
+            while w.conn.poll():
+                try:
+                    result = w.conn.recv()
+                except (EOFError, OSError) as exc:
+                    raise CameraError(f"camera process {w.proc.name} died") from exc
+                w.busy = False
+                if isinstance(result, str):
+                    raise CameraError(f"camera process {w.proc.name}: {result}")
+                self._store(result)
 
     def capture(self, qpos: Array, stamp: float) -> bool:
         """Request frames of all cameras at this state. False if still busy with the last one."""
@@ -189,14 +202,16 @@ class CameraRig:
             self._store(self._inline.render(np.array(qpos), stamp))
             return True
         self._collect()
-        if self._busy:
+        if any(w.busy for w in self._workers):
             return False
-        if self._proc is None or not self._proc.is_alive():
-            raise CameraError("camera process is not running")
-        assert self._conn is not None
+        dead = [w.proc.name for w in self._workers if not w.proc.is_alive()]
+        if dead:
+            raise CameraError(f"camera process(es) {', '.join(dead)} not running")
         self._capture_unix = time.time()
-        self._conn.send((np.array(qpos), stamp))
-        self._busy = True
+        q = np.array(qpos)
+        for w in self._workers:
+            w.conn.send((q, stamp))
+            w.busy = True
         return True
 
     def take(self) -> list[CameraImage]:
@@ -210,14 +225,12 @@ class CameraRig:
         if self._inline is not None:
             self._inline.close()
             self._inline = None
-        if self._conn is not None:
+        for w in self._workers:
             with contextlib.suppress(OSError):
-                self._conn.send(None)
-        if self._proc is not None:
-            self._proc.join(timeout=5.0)
-            if self._proc.is_alive():
-                self._proc.kill()
-            self._proc = None
-        if self._conn is not None:
-            self._conn.close()
-            self._conn = None
+                w.conn.send(None)
+        for w in self._workers:
+            w.proc.join(timeout=5.0)
+            if w.proc.is_alive():
+                w.proc.kill()
+            w.conn.close()
+        self._workers = []
