@@ -24,6 +24,10 @@ CONTROL_PERIOD = 0.01  # 100 Hz
 log = logging.getLogger(__name__)
 
 
+DEFAULT_RT_PRIORITY = 20
+"""SCHED_FIFO priority of the realtime control loop (above the recorder sampler's 10)."""
+
+
 def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realtime") -> None:
     p.add_argument(
         "--backend",
@@ -92,7 +96,7 @@ def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realti
     p.add_argument(
         "--rt-priority",
         type=int,
-        default=20,
+        default=DEFAULT_RT_PRIORITY,
         help="SCHED_FIFO priority of the control loop in realtime (1-99; 0: normal scheduling)",
     )
 

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import mujoco
 import numpy as np
-from flyinghand.onboard.app import make_onboard_controller
+from flyinghand.onboard.app import DEFAULT_RT_PRIORITY, make_onboard_controller
 from flyinghand.onboard.baseline import BaselineController
 from flyinghand.onboard.clock import RealtimeClock
 from flyinghand.onboard.service import OnboardService, TickRecord
@@ -17,6 +18,7 @@ from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 from flyinghand.shared import messages as msg
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.messages import Mode
+from flyinghand.shared.realtime import take_realtime_priority
 from flyinghand.shared.transport import TransportConfig, open_session
 from flyinghand.shared.vehicle import load_vehicle_params
 
@@ -90,6 +92,9 @@ def _loop(params, seconds: float) -> dict[str, float]:
 
     service.on_tick.append(record)
     service.start()
+    # As `flyinghand onboard` runs it: the loop under SCHED_FIFO, taken after the camera
+    # processes started (they must not inherit it).
+    rt = take_realtime_priority(DEFAULT_RT_PRIORITY, "bench loop")
     last = None
     frames = 0
     n = int(seconds / clock.period)
@@ -108,6 +113,8 @@ def _loop(params, seconds: float) -> dict[str, float]:
             last = rec.t
         frames = service._seq["camera"]
     finally:
+        if rt:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         service.close()
         session.close()
     jitter = np.abs(np.array(periods) - clock.period * 1e3)
@@ -119,6 +126,7 @@ def _loop(params, seconds: float) -> dict[str, float]:
         "loop_late_ticks": clock.late_ticks,
         "loop_camera_frames_per_s": frames / seconds,
         "loop_seconds": seconds,
+        "loop_sched_fifo": int(rt),
         "loop_tracking_fraction": modes.count(Mode.TRACKING) / max(len(modes), 1),
     }
 
