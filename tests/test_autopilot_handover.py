@@ -187,7 +187,7 @@ def test_chunk_actions_at_50_hz_then_the_last_held_until_the_next_chunk():
             assert ap.target().pos[0] == pytest.approx(rows[i, 0])
         clock.t = t_obs + k / ACTION_HZ + 0.001  # used up: the last row held, the next asked
         assert ap.target().pos[0] == pytest.approx(rows[-1, 0])
-        wait_until(lambda: len(policy.threads) == 2)  # queried when used up, not before
+        wait_until(lambda: len(policy.threads) == 2)  # an instant policy: asked when used up
         t_obs2 = clock.t  # what the worker read before calling the (gated) policy
         for i in range(k + 1, k + 5):  # the query is under way: the last row is still held
             clock.t = t_obs + i / ACTION_HZ + 0.001
@@ -201,6 +201,29 @@ def test_chunk_actions_at_50_hz_then_the_last_held_until_the_next_chunk():
         i2 = int((clock.t - t_obs2) * ACTION_HZ)
         assert i2 == 4
         assert ap.target().pos[0] == pytest.approx(rows[i2, 0])
+
+
+def test_a_slow_policy_is_asked_for_the_next_chunk_ahead_of_time():
+    k, delay = 20, 0.1  # a 0.4 s chunk, 0.1 s inference: asked with 1.2 x 0.1 s left
+    policy = FakePolicy(constant_rows(START.pos, k=k), delay_s=delay)
+    ap, _, clock = make(policy)
+    with ap:
+        ap.engage(START)
+        wait_until(lambda: ap.latest_chunk() is not None)
+        chunk = ap.latest_chunk()
+        assert chunk.infer_ms >= 1e3 * delay
+        lead_steps = 1.2 * chunk.infer_ms / 1e3 * ACTION_HZ
+        early = k - int(lead_steps) - 2  # more than the lead left: not yet
+        clock.t = chunk.t_obs + early / ACTION_HZ + 0.001
+        ap.target()
+        time.sleep(0.3)
+        assert len(policy.threads) == 1
+        clock.t = chunk.t_obs + (k - int(lead_steps)) / ACTION_HZ + 0.001  # within the lead
+        ap.target()
+        wait_until(lambda: len(policy.threads) == 2)
+        wait_until(lambda: ap.latest_chunk().number == 2)
+        # Arrived before the first ran out: the sender switches without holding a row.
+        assert ap.latest_chunk().t_obs < chunk.t_obs + k / ACTION_HZ
 
 
 def test_disengage_returns_the_last_target_sent():

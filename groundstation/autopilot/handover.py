@@ -7,8 +7,10 @@ hundreds of ms on a CPU) delays no target and no telemetry. Before engaging, the
 *preview* chunk fresh, for the UI to draw where the policy would go.
 
 Engaged, ``target(now)`` is the target to send: the chunk's actions at 50 Hz (a chunk's action
-0 belongs to the instant its observation was read; the next chunk is queried once the current
-one is used up, and its last action is held meanwhile), passed through a rate limiter that
+0 belongs to the instant its observation was read). The next chunk is queried ahead, when what
+is left of the current one lasts no longer than the last inference took (x ``prefetch_margin``),
+so it arrives about as the current one runs out; if it is late, the last action is held until
+it comes. The targets pass a rate limiter that
 starts at the operator's target of the moment of engaging. Consecutive outputs therefore never
 move faster than the onboard reference may (``SafetyConfig.max_ref_speed`` and
 ``max_ref_ang_speed``) — a policy whose first action lies 40 cm away glides there instead of
@@ -119,6 +121,9 @@ class HandoverConfig:
     """One output moves at most this much time's worth of the limits, however late it is
     asked for: a sender that stalls must not make the next target leap (the station's send
     period)."""
+    prefetch_margin: float = 1.2
+    """The next chunk is asked for when the current one has this many last-inference times
+    left (1.0 would be just in time, with nothing to spare for a slower query)."""
     preview_period_s: float = 0.2
     """Preview chunks are queried this often while not engaged (inference shares the CPU)."""
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = (
@@ -327,8 +332,8 @@ class Autopilot:
             goal = self._goal(now)
             dt, self._last_now = now - self._last_now, now
             out = self._limiter.out if goal is None else self._limiter.step(goal, dt)
-            used_up = self._exec is None or self._index(self._exec, now) >= len(self._exec.actions)
-        if used_up:
+            due = self._next_due(now)
+        if due:
             self._wake.set()
         return out
 
@@ -341,6 +346,16 @@ class Autopilot:
             self._exec = None
             self._events.append(f"handback: {reason}")
             return self._limiter.out
+
+    def _next_due(self, now: float) -> bool:
+        """Engaged: whether to query the next chunk now (call with the lock held)."""
+        c = self._exec
+        if c is None:
+            return True
+        left_s = (len(c.actions) - self._index(c, now)) / ACTION_HZ
+        latest = self._latest
+        lead_s = 0.0 if latest is None else self.cfg.prefetch_margin * latest.infer_ms / 1e3
+        return left_s <= lead_s
 
     def _index(self, chunk: Chunk, now: float) -> int:
         return int((now - chunk.t_obs) * ACTION_HZ + 1e-9)
@@ -358,14 +373,14 @@ class Autopilot:
 
     # --- the worker ------------------------------------------------------------------------
     def _wanted(self) -> bool:
-        """Whether to predict now: the flown chunk is used up, or the preview is stale."""
+        """Whether to predict now: the flown chunk is about to run out, or the preview is
+        stale."""
         now = self.clock()
         with self._lock:
             if self._policy is None:
                 return False
             if self._engaged:
-                c = self._exec
-                return c is None or self._index(c, now) >= len(c.actions)
+                return self._next_due(now)
             c = self._latest
             return self._preview and (c is None or now - c.t_obs >= self.cfg.preview_period_s)
 
