@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 from flyinghand.groundstation.recorder import EpisodeRecording
-from flyinghand.shared.messages import Mode, StatusCode
+from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import log_so3, quat_to_matrix
 from flyinghand.webui.browser import CHROMIUM, launch_chromium
 
@@ -28,15 +28,6 @@ POS_TOL_M = 1e-3
 ANG_TOL_RAD = 1e-3
 MIN_MOVE_M = 0.02
 ATTEMPTS = 5
-REFUSALS = {
-    StatusCode.MALFORMED,
-    StatusCode.NOT_FINITE,
-    StatusCode.OUTSIDE_WORKSPACE,
-    StatusCode.JUMP_TOO_LARGE,
-    StatusCode.BAD_QUATERNION,
-    StatusCode.BAD_GRIPPER,
-}
-"""Onboard's answers to a target it would not take."""
 HIDE_3D = """() => document.querySelectorAll("canvas").forEach((c) => {
   if (c.width > 300) c.parentElement.style.display = "none"; })"""
 
@@ -142,6 +133,15 @@ def _click_until(page, label: str, done, timeout: float, what: str) -> None:
     wait_for(attempt, timeout, what, interval=0.5)
 
 
+def _engage_step(page, link, ap) -> bool:
+    """One try at engaging: Engage if the vehicle tracks, else Track target first."""
+    if not ap.engaged:
+        tracking = link.state.latest.mode is Mode.TRACKING
+        _button(page, "Engage autopilot" if tracking else "Track target").click()
+        time.sleep(0.5)
+    return ap.engaged
+
+
 def _fly(page, link, station, progress, min_move_m: float) -> float:
     """Engage (tracking first if needed) until the autopilot has moved the EE ``min_move_m``
     the way it commands (``progress()``); returns the progress reached.
@@ -151,20 +151,13 @@ def _fly(page, link, station, progress, min_move_m: float) -> float:
     HOLD"), as it must. Then track and engage again (bounded)."""
     ap = station.autopilot
 
-    def engage() -> bool:
-        if not ap.engaged:
-            tracking = link.state.latest.mode is Mode.TRACKING
-            _button(page, "Engage autopilot" if tracking else "Track target").click()
-            time.sleep(0.5)
-        return ap.engaged
-
     def flown() -> float:
         """The progress once past ``min_move_m``; 1e-9 (done waiting) once handed back."""
         p = progress()
         return p if p > min_move_m else 0.0 if ap.engaged else 1e-9
 
     for _ in range(ATTEMPTS):
-        wait_for(engage, 30, "the autopilot engaged", interval=0.5)
+        wait_for(lambda: _engage_step(page, link, ap), 30, "the autopilot engaged", interval=0.5)
         reached = wait_for(flown, 45, "the autopilot to fly")
         if reached > min_move_m and ap.engaged:
             return reached
@@ -284,9 +277,11 @@ def test_autopilot_flies_and_a_gamepad_touch_hands_back(browser, autopilot_fligh
         assert np.allclose(s[2], last[2], atol=1e-6)
     assert np.allclose(station.command().ee_pos, last[1], atol=1e-9)  # the recorder's action
 
-    # No target was refused onboard (a failsafe hold is not a refusal).
+    # No target was refused onboard (a failsafe hold is not a refusal: it names no command).
     new = list(link.statuses)[-(link.status_total - statuses_before) :]
-    refused = [(st.code, st.reason) for st in new if st.code in REFUSALS]
+    refused = [
+        (st.code, st.reason) for st in new if st.ref_key == link.keys.ee_target and not st.accepted
+    ]
     assert refused == []
 
     # Engagements and hand-backs, with their cause, are events of the take.
@@ -299,11 +294,7 @@ def test_autopilot_flies_and_a_gamepad_touch_hands_back(browser, autopilot_fligh
     # A key press (one with no button of its own) hands back as well, the target again
     # continuing from the autopilot's last one.
     def flying() -> bool:
-        if not ap.engaged:
-            tracking = link.state.latest.mode is Mode.TRACKING
-            _button(page, "Engage autopilot" if tracking else "Track target").click()
-            time.sleep(0.5)
-        return ap.engaged and sum(s[3] for s in sent[first_send:]) >= 5
+        return _engage_step(page, link, ap) and sum(s[3] for s in sent[first_send:]) >= 5
 
     for _ in range(ATTEMPTS):  # (bounded, as above: a failsafe hold hands back by itself)
         first_send = len(sent)
