@@ -14,7 +14,7 @@ from flyinghand.onboard.service import OnboardService
 from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.messages import Mode
-from flyinghand.shared.realtime import take_realtime_priority
+from flyinghand.shared.realtime import freeze_startup_heap, take_realtime_priority
 from flyinghand.shared.transport import DEFAULT_ENDPOINT, TransportConfig, open_session
 from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH, VehicleParams, load_vehicle_params
 
@@ -163,6 +163,7 @@ def run_onboard(args: argparse.Namespace) -> int:
             f"vehicle '{service.keys.vehicle}', listening on {endpoints}",
             flush=True,
         )
+        freeze_startup_heap()
         if args.clock == "realtime" and args.rt_priority > 0:
             take_realtime_priority(args.rt_priority, "control loop")
         service.run(duration=args.duration)

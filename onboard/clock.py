@@ -55,6 +55,10 @@ class RealtimeClock(Clock):
     max_catch_up = 25
     """A tick at most this many periods late runs at once (keeps the 100 Hz count through a
     short stall); later than that, the missed slots are skipped and counted as overruns."""
+    spin_s = 0.0002
+    """The end of each wait spins instead of sleeping. Kept short: under SCHED_FIFO every
+    spun microsecond counts against the kernel's real-time budget (95 % of each second, then
+    the thread is stopped for the rest), which a 1 ms spin with a ~8 ms tick used up."""
 
     def __init__(
         self,
@@ -87,9 +91,9 @@ class RealtimeClock(Clock):
             self.tick += missed
             deadline = self.tick * self.period
         remaining = deadline - self.now()
-        if remaining > 0.002:
-            self._sleep(remaining - 0.001)
-        while self.now() < deadline:  # the last millisecond spins: sleep() overshoots by ~0.1 ms
+        if remaining > self.spin_s:
+            self._sleep(remaining - self.spin_s)
+        while self.now() < deadline:  # sleep() overshoots by up to ~0.1 ms: spin the rest
             pass
         return self.now()
 

@@ -3,6 +3,7 @@ recorder's 50 Hz sampler."""
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 
@@ -21,3 +22,13 @@ def take_realtime_priority(priority: int, what: str) -> bool:
         return False
     log.info("%s at SCHED_FIFO priority %d", what, priority)
     return True
+
+
+def freeze_startup_heap() -> None:
+    """Move everything allocated so far (models, compiled solvers, renderer handles) out of the
+    garbage collector's reach. A full collection otherwise walks those ~90,000 objects, which
+    stalled the 100 Hz loop for ~28 ms a time on this project's 2-core VM; after this it walks
+    only what the loop itself allocates. Call once, from a process's own entry point, when
+    start-up is done (garbage created before it is never freed)."""
+    gc.collect()
+    gc.freeze()

@@ -18,7 +18,7 @@ from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 from flyinghand.shared import messages as msg
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.messages import Mode
-from flyinghand.shared.realtime import take_realtime_priority
+from flyinghand.shared.realtime import freeze_startup_heap, take_realtime_priority
 from flyinghand.shared.transport import TransportConfig, open_session
 from flyinghand.shared.vehicle import load_vehicle_params
 
@@ -94,6 +94,7 @@ def _loop(params, seconds: float) -> dict[str, float]:
     service.start()
     # As `flyinghand onboard` runs it: the loop under SCHED_FIFO, taken after the camera
     # processes started (they must not inherit it).
+    freeze_startup_heap()  # as the onboard service does
     rt = take_realtime_priority(DEFAULT_RT_PRIORITY, "bench loop")
     last = None
     frames = 0

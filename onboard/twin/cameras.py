@@ -9,6 +9,11 @@ slot (20 frames/s), where two render side by side on two cores. A capture reques
 previous one is still rendering is skipped, so frames never back up; both cameras are always
 captured at the same state. ``separate_process=False`` (lockstep)
 renders inline, deterministically. Needs MUJOCO_GL=egl (or osmesa) with no display.
+
+Frames come back over a SOCK_SEQPACKET socket pair, one datagram per message: the loop sees a
+frame only when all of it is there. (A multiprocessing pipe writes a message over 16 kB as a
+header and then a body; a renderer preempted between the two left the 100 Hz loop blocked in
+``recv`` for tens of milliseconds.)
 """
 
 from __future__ import annotations
@@ -16,9 +21,11 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
+import pickle
+import select
+import socket
 import time
 from dataclasses import dataclass
-from multiprocessing.connection import Connection
 
 import cv2
 import mujoco
@@ -92,8 +99,44 @@ class _Renderer:
             r.close()
 
 
+MAX_MESSAGE_BYTES = 4 << 20
+"""Largest message either way (a 640x480 JPEG is 10-100 kB): the sockets' buffers are sized
+for it, so a datagram always fits whole."""
+
+
+class Channel:
+    """One end of a message socket pair: each message arrives whole or not at all."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+
+    @staticmethod
+    def pair() -> tuple[Channel, Channel]:
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        for s in (a, b):
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, MAX_MESSAGE_BYTES)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, MAX_MESSAGE_BYTES)
+        return Channel(a), Channel(b)
+
+    def send(self, obj: object) -> None:
+        self.sock.sendall(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def poll(self, timeout: float = 0.0) -> bool:
+        return bool(select.select([self.sock], [], [], timeout)[0])
+
+    def recv(self) -> object:
+        """The next message (blocks until one is there); EOFError once the peer is gone."""
+        data = self.sock.recv(MAX_MESSAGE_BYTES)
+        if not data:
+            raise EOFError("the other end closed")
+        return pickle.loads(data)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 def _render_process(
-    conn: Connection, xml: str, cameras: tuple[CameraParams, ...], quality: int, niceness: int
+    conn: Channel, xml: str, cameras: tuple[CameraParams, ...], quality: int, niceness: int
 ) -> None:
     if niceness:
         os.nice(niceness)
@@ -126,7 +169,7 @@ class _Worker:
     """One camera's render process."""
 
     proc: mp.process.BaseProcess
-    conn: Connection
+    conn: Channel
     busy: bool = False
 
 
@@ -154,7 +197,7 @@ class CameraRig:
             return
         ctx = mp.get_context("spawn")  # never fork a process that holds Zenoh or GL state
         for cam in cameras:
-            conn, child = ctx.Pipe()
+            conn, child = Channel.pair()
             proc = ctx.Process(
                 target=_render_process,
                 args=(child, xml, (cam,), jpeg_quality, niceness),
@@ -185,7 +228,7 @@ class CameraRig:
 
     def _collect(self) -> None:
         for w in self._workers:
-            while w.conn.poll():
+            while w.conn.poll(0.0):
                 try:
                     result = w.conn.recv()
                 except (EOFError, OSError) as exc:
