@@ -69,3 +69,17 @@ def operator_message(status: msg.Status) -> str:
     """A status from onboard as one line for the operator: what, and why."""
     verdict = "" if status.accepted else "REJECTED "
     return f"{verdict}[{status.code}] {status.reason}"
+
+
+def link_health(tel: msg.Telemetry) -> str | None:
+    """What onboard had to drop or hold back on the link since it started, as one line for the
+    status bar; None while nothing was (a healthy link says nothing)."""
+    counts = (
+        (tel.inbox_overflows, "command floods (rings full)"),
+        (tel.commands_shed, "commands superseded"),
+        (tel.oversize_payloads, "oversize payloads"),
+        (tel.rejections_suppressed, "rejections summarised"),
+        (tel.statuses_dropped, "statuses dropped"),
+    )
+    parts = [f"{n} {what}" for n, what in counts if n]
+    return "onboard link: " + ", ".join(parts) if parts else None

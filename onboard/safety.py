@@ -83,6 +83,11 @@ def check_target(target: EETarget, previous: Array | None, cfg: SafetyConfig) ->
             f"target seq {target.seq} is not finite: ee_pos={list(target.ee_pos)} "
             f"ee_quat={list(target.ee_quat)} gripper={target.gripper}",
         )
+    if not np.isfinite(target.stamp):
+        # The stamp is echoed back (state's target_ack_stamp): no NaN may travel on.
+        return Verdict(
+            StatusCode.NOT_FINITE, f"target seq {target.seq} is not finite: stamp={target.stamp}"
+        )
     norm = float(np.linalg.norm(quat))
     if abs(norm - 1.0) > 1e-3:
         return Verdict(

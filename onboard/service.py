@@ -4,16 +4,19 @@ Each tick: clock -> backend.read -> state estimate (EE by FK) -> drain ground co
 validate, mode transitions) -> failsafes (stale target, lost link, touchdown) -> shaped
 reference -> controller -> allocation -> backend.write -> publish state, telemetry, cameras.
 
-Zenoh callbacks only append raw payloads to a bounded inbox; all decoding and checking runs
-in the loop thread, so a flood or a garbage payload cannot stall or corrupt the loop.
+The loop never waits on the network. Commands arrive in per-key rings that Zenoh fills in its
+own threads (``inbox.py``); a tick takes a bounded number of them, checks only the newest few
+targets, and says each kind of rejection at most once per period. What the loop publishes goes
+to an outbox (``outbox.py``) whose threads make the Zenoh puts, so a slow subscriber or a
+congested link costs the loop nothing.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,10 +26,12 @@ from flyinghand.onboard.backend import Actuation, Backend, CameraImage, disarmed
 from flyinghand.onboard.clock import Clock
 from flyinghand.onboard.controller import Controller, ControlOutput, Reference
 from flyinghand.onboard.estimator import StateEstimate, estimate_state
+from flyinghand.onboard.inbox import MODE_CAPACITY, TARGET_CAPACITY, Inbox, RejectionLimiter
+from flyinghand.onboard.outbox import Outbox
 from flyinghand.onboard.reference import Goal, ReferenceShaper
 from flyinghand.onboard.safety import FLYING, SafetyConfig, check_target, check_transition
 from flyinghand.shared import messages as msg
-from flyinghand.shared.keys import Keys
+from flyinghand.shared.keys import DELIVERY, Keys
 from flyinghand.shared.kinematics import arm_fk
 from flyinghand.shared.messages import Mode, StatusCode
 from flyinghand.shared.rotations import Array, matrix_to_quat, quat_to_matrix, rot_z, yaw_of
@@ -34,7 +39,24 @@ from flyinghand.shared.vehicle import VehicleParams
 
 log = logging.getLogger(__name__)
 
-INBOX_SIZE = 256
+TARGET_BUDGET = 8
+"""Targets a tick decodes and checks at most: the newest, in order (the last valid one wins).
+A sender streams one or two per tick; beyond this, older ones are superseded (counted in
+telemetry, not answered), so a flood costs the loop at most eight decodes a tick."""
+ANSWERED = (StatusCode.ACCEPTED, StatusCode.MODE_CHANGED, StatusCode.TASK_SUCCESS)
+"""Status codes that report success (``Status.accepted``)."""
+
+_CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
+_PRIORITY = {
+    "real_time": zenoh.Priority.REAL_TIME,
+    "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
+    "data": zenoh.Priority.DATA,
+}
+
+
+def _finite_or(value: float, default: float = -1.0) -> float:
+    """Echoed stamps come from the ground: a NaN one must not reach a published message."""
+    return value if math.isfinite(value) else default
 
 
 @dataclass
@@ -77,7 +99,7 @@ def state_message(
         ee_target_pos=tuple(ref.ee_pos),
         ee_target_quat=tuple(matrix_to_quat(ref.ee_R)),
         target_ack_seq=-1 if target is None else target.seq,
-        target_ack_stamp=-1.0 if target is None else target.stamp,
+        target_ack_stamp=-1.0 if target is None else _finite_or(target.stamp),
     )
 
 
@@ -94,10 +116,13 @@ class OnboardService:
         session: zenoh.Session | None = None,
         initial_mode: Mode = Mode.DISARMED,
         base_controller: Controller | None = None,
+        publisher_priority: int = 0,
     ) -> None:
         """``controller`` tracks EE targets (TRACKING, HOLD). ``base_controller``, if given,
         flies the base-centric phases (take-off and HOVER, LAND): an EE-centric cost leaves
-        the base height free, and a 10-DoF vehicle can hold the EE goal from many heights."""
+        the base height free, and a 10-DoF vehicle can hold the EE goal from many heights.
+        ``publisher_priority``: SCHED_FIFO priority of the outbox's publisher threads (0: normal;
+        give it just below the loop's when the loop runs real-time)."""
         if initial_mode not in (Mode.DISARMED, Mode.HOVER):
             raise ValueError(f"initial mode must be DISARMED or HOVER, got {initial_mode}")
         self.params = params
@@ -114,8 +139,11 @@ class OnboardService:
         self.shaper = ReferenceShaper(
             max_speed=safety.max_ref_speed, max_ang_speed=safety.max_ref_ang_speed
         )
-        self._inbox: deque[tuple[str, bytes, float]] = deque(maxlen=INBOX_SIZE)
-        self.dropped_commands = 0
+        self.inbox = Inbox({keys.ee_target: TARGET_CAPACITY, keys.mode_cmd: MODE_CAPACITY})
+        self.limiter = RejectionLimiter()
+        self.outbox = Outbox(priority=publisher_priority)
+        self.superseded_targets = 0
+        """Targets not checked because a newer one arrived in the same tick."""
         self._goal: Goal | None = None
         self._target: msg.EETarget | None = None
         self._target_time = -np.inf
@@ -128,7 +156,6 @@ class OnboardService:
         self._started = False
         self.ticks = 0
         self._pub: dict[str, zenoh.Publisher] = {}
-        self._subs: list[zenoh.Subscriber] = []
         self._token: zenoh.LivelinessToken | None = None
         self._task_done = False
         self.on_tick: list = []
@@ -143,23 +170,20 @@ class OnboardService:
         s = self.session
         if s is not None:
             k = self.keys
-            fast = dict(
-                congestion_control=zenoh.CongestionControl.DROP,
-                priority=zenoh.Priority.REAL_TIME,
-                express=True,
-            )
-            self._pub["state"] = s.declare_publisher(k.state, **fast)
-            self._pub["telemetry"] = s.declare_publisher(k.telemetry, **fast)
-            # Rejections and mode changes must not be lost.
-            self._pub["status"] = s.declare_publisher(
-                k.status, congestion_control=zenoh.CongestionControl.BLOCK
-            )
-            for cam in self.backend.camera_names:
-                self._pub[f"camera/{cam}"] = s.declare_publisher(
-                    k.camera(cam), congestion_control=zenoh.CongestionControl.DROP
+            topics = {"state": k.state, "telemetry": k.telemetry, "status": k.status}
+            topics |= {f"camera/{c}": k.camera(c) for c in self.backend.camera_names}
+            for name, key in topics.items():
+                d = DELIVERY[name.split("/")[0]]
+                pub = s.declare_publisher(
+                    key,
+                    congestion_control=_CONGESTION[d.congestion],
+                    priority=_PRIORITY[d.priority],
+                    express=d.lane == "fast",  # state: no batching delay
                 )
-            for key in (k.ee_target, k.mode_cmd):
-                self._subs.append(s.declare_subscriber(key, self._on_sample))
+                self._pub[name] = pub
+                self.outbox.add(name, d.lane, pub.put)
+            self.outbox.start()
+            self.inbox.attach(s)
             self._token = s.liveliness().declare_token(k.alive)
         est = estimate_state(self.params, self.backend.read())
         self._active.reset(est)
@@ -167,26 +191,19 @@ class OnboardService:
         self.clock.align()
         self._started = True
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        # Runs on Zenoh's thread: no decoding, no blocking.
-        self.submit(str(sample.key_expr), sample.payload.to_bytes())
-
     def submit(self, key: str, payload: bytes) -> None:
         """Queue a raw command payload (as received on ``key``) for the next tick."""
-        if len(self._inbox) == self._inbox.maxlen:
-            self.dropped_commands += 1
-        self._inbox.append((key, payload, self.clock.now()))
+        self.inbox.submit(key, payload)
 
     def stop(self) -> None:
         self._stop.set()
 
     def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        self._subs.clear()
+        self.inbox.close()
         if self._token is not None:
             self._token.undeclare()
             self._token = None
+        self.outbox.close()  # sends what is waiting (the last statuses), then stops
         for pub in self._pub.values():
             pub.undeclare()
         self._pub.clear()
@@ -241,6 +258,7 @@ class OnboardService:
         self.backend.write(act)
         tick_ms = (time.perf_counter() - t0) * 1e3
         images = self._publish(now, est, ref, output, act, saturated, tick_ms, period)
+        self.outbox.flush()  # the publishers run while this thread sleeps until the next tick
         self.ticks += 1
         rec = TickRecord(now, self.mode, est, ref, output, act, tick_ms, statuses, images)
         for cb in self.on_tick:
@@ -249,24 +267,24 @@ class OnboardService:
 
     # --- commands --------------------------------------------------------------------------
     def _drain_inbox(self, now: float, est: StateEstimate, statuses: list[msg.Status]) -> None:
-        while self._inbox:
-            key, payload, t_recv = self._inbox.popleft()
-            if key == self.keys.ee_target:
-                self._handle_target(payload, t_recv, est, statuses)
-            elif key == self.keys.mode_cmd:
-                self._handle_mode(payload, now, est, statuses)
-            else:
-                self._status(statuses, StatusCode.MALFORMED, f"unexpected key {key!r}", key=key)
+        batch = self.inbox.drain()
+        # Targets first: a 'track' that arrives with its anchoring target finds it fresh.
+        targets = batch[self.keys.ee_target]
+        if len(targets) > TARGET_BUDGET:  # a burst or a flood: the newest are the ones that count
+            self.superseded_targets += len(targets) - TARGET_BUDGET
+            targets = targets[-TARGET_BUDGET:]
+        for payload in targets:
+            self._handle_target(payload, now, statuses)
+        for payload in batch[self.keys.mode_cmd]:
+            self._handle_mode(payload, now, est, statuses)
 
-    def _handle_target(
-        self, payload: bytes, t_recv: float, est: StateEstimate, statuses: list[msg.Status]
-    ) -> None:
+    def _handle_target(self, payload: bytes, t_recv: float, statuses: list[msg.Status]) -> None:
+        """Decode and check one target; an accepted one becomes the goal."""
         key = self.keys.ee_target
         try:
             target = msg.decode(payload, msg.EETarget)
         except msg.MessageError as exc:
-            code = StatusCode.SCHEMA_MISMATCH if "schema" in str(exc) else StatusCode.MALFORMED
-            self._status(statuses, code, f"EE target rejected: {exc}", key=key)
+            self._status(statuses, _decode_code(exc), f"EE target rejected: {exc}", key=key)
             return
         previous = None
         if self._target is not None and t_recv - self._target_time < self.safety.link_timeout_s:
@@ -290,8 +308,7 @@ class OnboardService:
         try:
             cmd = msg.decode(payload, msg.ModeCommand)
         except msg.MessageError as exc:
-            code = StatusCode.SCHEMA_MISMATCH if "schema" in str(exc) else StatusCode.MALFORMED
-            self._status(statuses, code, f"mode command rejected: {exc}", key=key)
+            self._status(statuses, _decode_code(exc), f"mode command rejected: {exc}", key=key)
             return
         self._link_time = now
         height = self._height_above_landed(est)
@@ -305,7 +322,8 @@ class OnboardService:
         if nxt is None:
             self._status(statuses, verdict.code, verdict.reason, key=key, ref=cmd)
             return
-        self._enter(nxt, est, reason=f"{cmd.request} from {cmd.source or 'ground'}")
+        source = msg.bounded(cmd.source, 40) or "ground"
+        self._enter(nxt, est, reason=f"{cmd.request} from {source}")
         self._status(statuses, StatusCode.ACCEPTED, verdict.reason, key=key, ref=cmd)
 
     # --- modes -----------------------------------------------------------------------------
@@ -438,27 +456,39 @@ class OnboardService:
         key: str = "",
         ref: msg.EETarget | msg.ModeCommand | None = None,
     ) -> None:
+        """Report a command's fate or an event; rejections at most once per (key, code) per
+        period, with the count suppressed since (log lines likewise)."""
+        now = self.clock.now()
+        accepted = code in ANSWERED
+        suppressed = 0
+        if not accepted:
+            admitted = self.limiter.admit(key, code, now)
+            if admitted is None:
+                return
+            suppressed = admitted
+        if suppressed:
+            reason = f"{reason} (+{suppressed} like it in the last {self.limiter.period_s} s)"
         self._seq["status"] += 1
         st = msg.Status(
             seq=self._seq["status"],
-            stamp=self.clock.now(),
+            stamp=now,
             code=code,
-            accepted=code
-            in (StatusCode.ACCEPTED, StatusCode.MODE_CHANGED, StatusCode.TASK_SUCCESS),
-            reason=reason,
+            accepted=accepted,
+            reason=msg.bounded(reason),
             mode=self.mode,
             ref_key=key,
             ref_seq=-1 if ref is None else ref.seq,
-            ref_stamp=-1.0 if ref is None else ref.stamp,
+            ref_stamp=-1.0 if ref is None else _finite_or(ref.stamp),
+            suppressed=suppressed,
         )
         statuses.append(st)
         if code is StatusCode.TASK_SUCCESS:
-            log.info("%s: %s", code.value, reason)
+            log.info("%s: %s", code.value, st.reason)
         elif code is not StatusCode.ACCEPTED:
-            log.warning("%s: %s", code.value, reason)
-        pub = self._pub.get("status")
-        if pub is not None:
-            pub.put(msg.encode(st))
+            log.warning("%s: %s", code.value, st.reason)
+        if "status" in self.outbox:
+            # Acceptances and events are the last to go if the publisher falls behind.
+            self.outbox.enqueue("status", msg.encode(st), important=accepted or not key)
 
     def _publish(
         self,
@@ -472,12 +502,12 @@ class OnboardService:
         period: float,
     ) -> list[CameraImage]:
         images = self.backend.read_cameras()  # taken every tick: the rig never backs up
-        if not self._pub:
+        if "state" not in self.outbox:
             return images
         self._seq["state"] += 1
         t = self._target
         state = state_message(now, self.mode, est, ref, seq=self._seq["state"], target=t)
-        self._pub["state"].put(msg.encode(state))
+        self.outbox.offer("state", msg.encode(state))
         self._seq["telemetry"] += 1
         zeros6 = (0.0,) * 6
         tel = msg.Telemetry(
@@ -500,14 +530,22 @@ class OnboardService:
             solver_status="" if output is None else output.status,
             solve_ms=0.0 if output is None else output.lin_ms + output.qp_ms,
             qp_iterations=0 if output is None else output.iterations,
+            late_ticks=self.clock.late_ticks,
+            inbox_overflows=self.inbox.overflows,
+            commands_shed=self.inbox.shed + self.superseded_targets,
+            oversize_payloads=self.inbox.oversize,
+            rejections_suppressed=self.limiter.suppressed,
+            statuses_dropped=self.outbox.dropped,
+            messages_superseded=self.outbox.superseded,
         )
-        self._pub["telemetry"].put(msg.encode(tel))
+        self.outbox.offer("telemetry", msg.encode(tel))
         for img in images:
-            pub = self._pub.get(f"camera/{img.camera}")
-            if pub is None:
+            name = f"camera/{img.camera}"
+            if name not in self.outbox:
                 continue
             self._seq["camera"] += 1
-            pub.put(
+            self.outbox.offer(
+                name,
                 msg.encode(
                     msg.CameraFrame(
                         seq=img.seq,
@@ -519,6 +557,12 @@ class OnboardService:
                         capture_stamp=img.stamp,
                         capture_unix_s=img.capture_unix_s,
                     )
-                )
+                ),
             )
         return images
+
+
+def _decode_code(exc: msg.MessageError) -> StatusCode:
+    return (
+        StatusCode.SCHEMA_MISMATCH if isinstance(exc, msg.SchemaMismatch) else StatusCode.MALFORMED
+    )

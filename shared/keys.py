@@ -4,6 +4,38 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """How onboard publishes a topic (``onboard/outbox.py`` carries it out)."""
+
+    lane: str
+    """Publisher thread: topics in one lane share it, so keep slow puts in their own."""
+    newest_only: bool
+    """True: a message not yet sent when a newer one is ready is replaced (and counted)."""
+    congestion: Literal["drop", "block"]
+    """Zenoh congestion control on a congested link."""
+    priority: Literal["real_time", "interactive_high", "data"]
+    """Zenoh priority: each has its own transmission queue on a link."""
+
+
+# Onboard -> ground, per topic. Nothing here may wait: DROP everywhere, because BLOCK makes a
+# put wait for the slowest subscriber (and Zenoh closes that link after 5 s anyway), which
+# would hold every other peer's copy behind it.
+DELIVERY: dict[str, Delivery] = {
+    # Only the newest state matters; a late one is worse than none.
+    "state": Delivery("fast", True, "drop", "real_time"),
+    "telemetry": Delivery("fast", True, "drop", "real_time"),
+    # 30-50 kB each: their own lane, so a frame stuck in a congested queue delays no state.
+    "camera": Delivery("camera", True, "drop", "data"),
+    # Answers to commands and onboard events must not be lost to a slow moment: they queue
+    # (bounded, drops counted, rejections dropped first) on their own priority queue, which
+    # state and frames never fill.
+    "status": Delivery("status", False, "drop", "interactive_high"),
+}
+
 
 _VEHICLE_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 

@@ -14,6 +14,14 @@ import msgspec
 import numpy as np
 
 SCHEMA_VERSION = 1
+"""Fields added with a default (read as that default from an older peer) keep the version."""
+
+MAX_COMMAND_BYTES = 4096
+"""Largest command payload onboard decodes: an EETarget is ~150 bytes, a ModeCommand ~60;
+anything bigger is rejected unread, so a 100 kB payload costs the loop nothing."""
+
+MAX_REASON_CHARS = 200
+"""Longest status reason: reasons name the offending value, but never echo a payload."""
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]  # (w, x, y, z)
@@ -107,6 +115,24 @@ class Telemetry(_Message, frozen=True, kw_only=True):
     solve_ms: float = 0.0
     """Controller solve time this tick (MPC: linearisation + QP)."""
     qp_iterations: int = 0
+    late_ticks: int = 0
+    """Ticks that started more than one period late since start."""
+    # The link's health, since start (onboard/inbox.py, onboard/outbox.py):
+    inbox_overflows: int = 0
+    """Ticks that found a command key's receive ring full: payloads were dropped before the
+    tick saw them, oldest first (at least one each time; Zenoh's ring does not count them)."""
+    commands_shed: int = 0
+    """Command payloads taken from the inbox but not decoded: superseded targets beyond the
+    per-tick budget (only the newest targets matter) and in-process submissions that overflowed."""
+    oversize_payloads: int = 0
+    """Command payloads over MAX_COMMAND_BYTES, rejected before decoding."""
+    rejections_suppressed: int = 0
+    """Rejection statuses (and their log lines) not sent: one per (key, code) per period."""
+    statuses_dropped: int = 0
+    """Statuses the publisher could not keep up with (its bounded queue overflowed)."""
+    messages_superseded: int = 0
+    """State, telemetry and camera messages replaced by a newer one before the publisher sent
+    them (newest wins)."""
 
 
 class CameraFrame(_Message, frozen=True, kw_only=True):
@@ -152,11 +178,31 @@ class Status(_Message, frozen=True, kw_only=True):
     ref_seq: int = -1
     """seq of the message this answers (-1 when unknown, e.g. a garbage payload)."""
     ref_stamp: float = -1.0
-    """stamp of the message this answers, for link-latency measurement at the sender."""
+    """stamp of the message this answers, for link-latency measurement at the sender (-1 when
+    unknown or not finite)."""
+    suppressed: int = 0
+    """Statuses of this code on this key not sent since the previous one (onboard sends one
+    per period): a flood of bad commands is summarised, not echoed."""
 
 
 class MessageError(ValueError):
     """A payload that is not a valid message of the expected type."""
+
+
+class SchemaMismatch(MessageError):
+    """A message that says it is of another schema version than this build's."""
+
+
+class _Header(msgspec.Struct):
+    # Only the version, read from a payload that failed to decode as a whole.
+    schema: int = SCHEMA_VERSION
+
+
+def bounded(text: str, limit: int = MAX_REASON_CHARS) -> str:
+    """``text`` cut to ``limit`` characters (with an ellipsis), control characters replaced: a
+    reason may quote a value, never a whole payload."""
+    text = "".join(c if c.isprintable() else "?" for c in text[: limit + 1])
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 M = TypeVar("M", bound=_Message)
@@ -185,9 +231,28 @@ def decode(payload: bytes, kind: type[M]) -> M:
     try:
         msg = dec.decode(payload)
     except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-        raise MessageError(f"not a valid {kind.__name__}: {exc}") from exc
+        schema = _schema_of(payload)
+        if schema is not None and schema != SCHEMA_VERSION:
+            raise _mismatch(kind, schema) from exc
+        # msgspec names the path and may quote the value: keep it short.
+        raise MessageError(f"not a valid {kind.__name__}: {bounded(str(exc), 120)}") from exc
     if msg.schema != SCHEMA_VERSION:
-        raise MessageError(
-            f"{kind.__name__} has schema {msg.schema}, this build speaks {SCHEMA_VERSION}"
-        )
+        raise _mismatch(kind, msg.schema)
     return msg
+
+
+def _schema_of(payload: bytes) -> int | None:
+    """The schema number of a map payload that carries an integer one, else None."""
+    try:
+        return _header_decoder.decode(payload).schema
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None
+
+
+def _mismatch(kind: type, schema: int) -> SchemaMismatch:
+    return SchemaMismatch(
+        f"{kind.__name__} has schema {schema}, this build speaks {SCHEMA_VERSION}"
+    )
+
+
+_header_decoder = msgspec.msgpack.Decoder(_Header)

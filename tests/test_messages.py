@@ -32,8 +32,39 @@ def test_unknown_mode_request_is_rejected():
 
 def test_schema_mismatch_is_named():
     t = msg.EETarget(schema=99, ee_pos=(0, 0, 1))
-    with pytest.raises(msg.MessageError, match="schema 99"):
+    with pytest.raises(msg.SchemaMismatch, match="schema 99"):
         msg.decode(msg.encode(t), msg.EETarget)
+    # Another schema whose fields do not fit this build's is still a schema mismatch...
+    other = msgspec.msgpack.encode({"schema": 2, "ee_pos": "somewhere"})
+    with pytest.raises(msg.SchemaMismatch, match="schema 2, this build speaks 1"):
+        msg.decode(other, msg.EETarget)
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        msgspec.msgpack.encode({"schema": "1", "ee_pos": [0, 0, 1]}),  # wrong type at $.schema
+        msgspec.msgpack.encode("a string, not a map"),
+        msgspec.msgpack.encode([1, 2, 3]),
+        b"\xc1",
+    ],
+)
+def test_a_payload_of_the_wrong_type_is_malformed_not_a_schema_mismatch(payload):
+    # ...but a wrong type anywhere, the schema field included, is malformed.
+    with pytest.raises(msg.MessageError) as err:
+        msg.decode(payload, msg.EETarget)
+    assert not isinstance(err.value, msg.SchemaMismatch)
+
+
+def test_errors_never_echo_a_payload():
+    huge = msgspec.msgpack.encode({"schema": 1, "request": "x" * 50_000})
+    with pytest.raises(msg.MessageError) as err:
+        msg.decode(huge, msg.ModeCommand)
+    assert "Invalid enum value" in str(err.value)
+    assert len(str(err.value)) < 160
+    assert msg.bounded("a\x00b\nc" + "z" * 500) == "a?b?c" + "z" * 194 + "…"
+    assert len(msg.bounded("z" * 500)) == msg.MAX_REASON_CHARS
+    assert msg.bounded("short") == "short"
 
 
 def test_keys_refuse_wildcards():

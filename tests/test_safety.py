@@ -11,6 +11,7 @@ CFG = SafetyConfig()
     [
         (EETarget(ee_pos=(0, float("nan"), 1.3)), StatusCode.NOT_FINITE, "not finite"),
         (EETarget(ee_pos=(0, 0, float("inf"))), StatusCode.NOT_FINITE, "not finite"),
+        (EETarget(ee_pos=(0, 0, 1.3), stamp=float("nan")), StatusCode.NOT_FINITE, "stamp=nan"),
         (EETarget(ee_pos=(0, 0, 9.0)), StatusCode.OUTSIDE_WORKSPACE, "axis z"),
         (EETarget(ee_pos=(-7.0, 0, 1.0)), StatusCode.OUTSIDE_WORKSPACE, "axis x"),
         (EETarget(ee_pos=(0, 0, 1.3), ee_quat=(2, 0, 0, 0)), StatusCode.BAD_QUATERNION, "norm"),

@@ -107,9 +107,13 @@ def test_bad_targets_are_rejected_and_the_vehicle_keeps_flying(params, payload_k
         else:
             svc.submit(pilot.keys.ee_target, b"\x93\xa3not a target")
         statuses.extend(svc.tick().statuses)
+    # One status per (key, code) per period, the next one counting those held back.
     rejections = [s for s in statuses if not s.accepted]
-    assert len(rejections) == 50
+    period_ticks = round(svc.limiter.period_s / svc.clock.period)
+    assert len(rejections) == -(-50 // period_ticks)
     assert all(s.code is code and words in s.reason for s in rejections)
+    assert [s.suppressed for s in rejections] == [0] + [period_ticks - 1] * (len(rejections) - 1)
+    assert svc.limiter.suppressed == 50 - len(rejections)
     assert svc.mode is Mode.TRACKING
     errors = _fly(svc, pilot, twin, HOVER_EE, 1.0)
     assert max(np.linalg.norm(e) for e in errors) < 0.06

@@ -33,6 +33,7 @@ from flyinghand.groundstation.autopilot.handover import (
 from flyinghand.groundstation.cockpit import (
     HoldConfirm,
     arm_readiness,
+    link_health,
     link_lost,
     operator_message,
 )
@@ -685,6 +686,9 @@ class GroundStation:
         if isinstance(tel, msg.Telemetry):
             parts.append(f"EE error {100 * tel.ee_error_m:.1f} cm")
             parts.append(f"{tel.controller} solve {tel.solve_ms:.1f} ms")
+            health = link_health(tel)
+            if health is not None:
+                parts.append(health)
         rates = [
             f"{name} {stream.rate_hz():.0f} fps"
             for name, stream in sorted(self.link.cameras.items())
