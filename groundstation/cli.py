@@ -242,6 +242,22 @@ def _parser() -> argparse.ArgumentParser:
     pol.add_argument(
         "--threads", type=int, default=None, help="torch CPU threads (default: half the cores)"
     )
+    lnk = bench_sub.add_parser(
+        "link",
+        help="a slow subscriber and a flood of bad payloads vs the 100 Hz loop",
+        description="The onboard service (twin, realtime, default stack) tracking a held target "
+        "while misbehaving Zenoh peers run as their own processes: a subscriber on every key "
+        "sleeping 200 ms per sample with 100 bad targets/s, and a 3 s flood of mixed bad "
+        "payloads on both command keys. Loop period, overruns, state rate, EE deviation, "
+        "rejection statuses and the link counters onboard reports.",
+    )
+    lnk.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    lnk.add_argument(
+        "--scenarios",
+        default="slow-subscriber,flood",
+        help="comma-separated: slow-subscriber, flood (default both)",
+    )
+    lnk.add_argument("--seconds", type=float, default=30.0, help="slow-subscriber watch window (s)")
     lat = bench_sub.add_parser(
         "latency",
         help="gizmo -> onboard latency and camera capture -> browser latency",
@@ -346,6 +362,10 @@ def main(argv: list[str] | None = None) -> int:
             from flyinghand.groundstation.dataset.bench import run_bench_recording
 
             return run_bench_recording(args)
+        if args.command == "bench" and args.bench == "link":
+            from flyinghand.onboard.bench.link import run_bench_link
+
+            return run_bench_link(args)
         if args.command == "bench" and args.bench == "latency":
             from flyinghand.webui.bench import run_bench_latency
 

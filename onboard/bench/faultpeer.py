@@ -1,4 +1,5 @@
-"""A misbehaving Zenoh peer, as its own process, for the link fault tests.
+"""A misbehaving Zenoh peer, as its own process, for `flyinghand bench link` and its tests:
+``python -m flyinghand.onboard.bench.faultpeer MODE --connect ENDPOINT --seconds S --out JSON``.
 
   slow-subscriber  subscribes to every key under the vehicle's root, sleeping in each callback
   bad-targets      sends invalid EE targets at a fixed rate
