@@ -14,9 +14,10 @@ encodes each message and drops it into a lane; one publisher thread per lane sen
 
 Lanes have their own threads so a stalled camera put cannot delay the state, and statuses
 never wait behind a 50 kB frame. The threads are woken once per tick (``flush``), when the loop
-is about to sleep, and run under SCHED_FIFO just below the loop when it has real-time priority:
-a Python thread that wants the interpreter lock mid-tick makes the loop hand it over and wait
-until that thread is scheduled, which at normal priority on a busy machine takes milliseconds.
+is about to sleep, so they rarely want the interpreter lock while it computes. They run at
+normal priority: under SCHED_FIFO their waits inside Zenoh's puts to a congested peer counted
+against the kernel's real-time budget that the loop needs (measured with a slow subscriber:
+a 41 ms loop stall and 38 late ticks in 30 s with FIFO publishers, none at normal priority).
 
 Which lane each topic uses, and why, is set next to the key definitions
 (``flyinghand.shared.keys.DELIVERY``).
@@ -28,8 +29,6 @@ import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-
-from flyinghand.shared.realtime import take_realtime_priority
 
 STATUS_QUEUE = 256
 """Statuses waiting for the publisher: ~2.5 s of the worst rate onboard can produce."""
@@ -46,9 +45,8 @@ class _Pending:
 class Lane:
     """One publisher thread and the messages waiting for it."""
 
-    def __init__(self, name: str, priority: int = 0) -> None:
+    def __init__(self, name: str) -> None:
         self.name = name
-        self.priority = priority
         self._latest: dict[str, bytes] = {}  # key -> newest payload (newest-wins keys)
         self._queue: deque[tuple[str, _Pending]] = deque()  # queued keys, in order
         self._puts: dict[str, Put] = {}
@@ -115,8 +113,6 @@ class Lane:
             return None  # closed and empty
 
     def _run(self) -> None:
-        if self.priority > 0:
-            take_realtime_priority(self.priority, f"outbox {self.name} publisher")
         while (item := self._next()) is not None:
             key, payload = item
             try:
@@ -137,16 +133,14 @@ class Lane:
 class Outbox:
     """Lanes by name; the loop calls ``offer`` / ``enqueue`` and returns at once."""
 
-    def __init__(self, *, priority: int = 0) -> None:
-        """``priority``: SCHED_FIFO priority of the publisher threads (0: normal scheduling)."""
-        self.priority = priority
+    def __init__(self) -> None:
         self._lanes: dict[str, Lane] = {}
         self._lane_of: dict[str, Lane] = {}
 
     def add(self, key: str, lane: str, put: Put) -> None:
         ln = self._lanes.get(lane)
         if ln is None:
-            ln = self._lanes[lane] = Lane(lane, self.priority)
+            ln = self._lanes[lane] = Lane(lane)
         ln.add_key(key, put)
         self._lane_of[key] = ln
 

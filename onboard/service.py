@@ -116,13 +116,10 @@ class OnboardService:
         session: zenoh.Session | None = None,
         initial_mode: Mode = Mode.DISARMED,
         base_controller: Controller | None = None,
-        publisher_priority: int = 0,
     ) -> None:
         """``controller`` tracks EE targets (TRACKING, HOLD). ``base_controller``, if given,
         flies the base-centric phases (take-off and HOVER, LAND): an EE-centric cost leaves
-        the base height free, and a 10-DoF vehicle can hold the EE goal from many heights.
-        ``publisher_priority``: SCHED_FIFO priority of the outbox's publisher threads (0: normal;
-        give it just below the loop's when the loop runs real-time)."""
+        the base height free, and a 10-DoF vehicle can hold the EE goal from many heights."""
         if initial_mode not in (Mode.DISARMED, Mode.HOVER):
             raise ValueError(f"initial mode must be DISARMED or HOVER, got {initial_mode}")
         self.params = params
@@ -141,7 +138,7 @@ class OnboardService:
         )
         self.inbox = Inbox({keys.ee_target: TARGET_CAPACITY, keys.mode_cmd: MODE_CAPACITY})
         self.limiter = RejectionLimiter()
-        self.outbox = Outbox(priority=publisher_priority)
+        self.outbox = Outbox()
         self.superseded_targets = 0
         """Targets not checked because a newer one arrived in the same tick."""
         self._goal: Goal | None = None

@@ -83,7 +83,11 @@ TINY = ACTConfig(
     encoder_layers=2,
     decoder_layers=1,
     vae_encoder_layers=1,
-    chunk=20,
+    # 1 s at 50 Hz. The scripted demos pause 0.5-2 s (e.g. at the peg's stand-off before
+    # insertion); with 20-step (0.4 s) chunks the overfit policy asked again mid-pause, saw
+    # the same images and pose, answered "stay" and stalled 6 cm short of the hole. A chunk
+    # that spans the pause carries it through, as ACT's chunking is meant to.
+    chunk=50,
     latent=8,
     kl_weight=10.0,
     dropout=0.0,
