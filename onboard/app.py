@@ -146,6 +146,9 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
         session=session,
         initial_mode=Mode.HOVER if args.start == "hover" or args.scene else Mode.DISARMED,
         base_controller=base_controller,
+        # Just below the loop: never preempts it, never left holding the interpreter lock
+        # behind the twin's renderers.
+        publisher_priority=max(0, args.rt_priority - 1) if args.clock == "realtime" else 0,
     )
 
 

@@ -14,10 +14,12 @@ encodes each message and drops it into a lane; one publisher thread per lane sen
 
 Lanes have their own threads so a stalled camera put cannot delay the state, and statuses
 never wait behind a 50 kB frame. The threads are woken once per tick (``flush``), when the loop
-is about to sleep, so they rarely want the interpreter lock while it computes. They run at
-normal priority: under SCHED_FIFO their waits inside Zenoh's puts to a congested peer counted
-against the kernel's real-time budget that the loop needs (measured with a slow subscriber:
-a 41 ms loop stall and 38 late ticks in 30 s with FIFO publishers, none at normal priority).
+is about to sleep. The state and status lanes run under SCHED_FIFO just below the loop when it
+has real-time priority: at normal priority, beside a software-rendering browser, the state
+stream stalled past the ground station's 0.5 s link-lost threshold. The camera lane stays at
+normal priority: its waits inside Zenoh's puts of large frames to a congested peer, under
+SCHED_FIFO, used the kernel's real-time budget the loop needs (a 41 ms loop stall with a slow
+subscriber).
 
 Which lane each topic uses, and why, is set next to the key definitions
 (``flyinghand.shared.keys.DELIVERY``).
@@ -29,6 +31,8 @@ import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+
+from flyinghand.shared.realtime import take_realtime_priority
 
 STATUS_QUEUE = 256
 """Statuses waiting for the publisher: ~2.5 s of the worst rate onboard can produce."""
@@ -45,8 +49,9 @@ class _Pending:
 class Lane:
     """One publisher thread and the messages waiting for it."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, priority: int = 0) -> None:
         self.name = name
+        self.priority = priority
         self._latest: dict[str, bytes] = {}  # key -> newest payload (newest-wins keys)
         self._queue: deque[tuple[str, _Pending]] = deque()  # queued keys, in order
         self._puts: dict[str, Put] = {}
@@ -113,6 +118,8 @@ class Lane:
             return None  # closed and empty
 
     def _run(self) -> None:
+        if self.priority > 0:
+            take_realtime_priority(self.priority, f"outbox {self.name} publisher")
         while (item := self._next()) is not None:
             key, payload = item
             try:
@@ -133,14 +140,17 @@ class Lane:
 class Outbox:
     """Lanes by name; the loop calls ``offer`` / ``enqueue`` and returns at once."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, priority: int = 0) -> None:
+        """``priority``: SCHED_FIFO priority of the publisher threads (0: normal scheduling)."""
+        self.priority = priority
         self._lanes: dict[str, Lane] = {}
         self._lane_of: dict[str, Lane] = {}
 
-    def add(self, key: str, lane: str, put: Put) -> None:
+    def add(self, key: str, lane: str, put: Put, *, realtime: bool = True) -> None:
+        """``realtime``: the lane's thread takes the outbox's priority (else normal)."""
         ln = self._lanes.get(lane)
         if ln is None:
-            ln = self._lanes[lane] = Lane(lane)
+            ln = self._lanes[lane] = Lane(lane, self.priority if realtime else 0)
         ln.add_key(key, put)
         self._lane_of[key] = ln
 

@@ -116,10 +116,13 @@ class OnboardService:
         session: zenoh.Session | None = None,
         initial_mode: Mode = Mode.DISARMED,
         base_controller: Controller | None = None,
+        publisher_priority: int = 0,
     ) -> None:
         """``controller`` tracks EE targets (TRACKING, HOLD). ``base_controller``, if given,
         flies the base-centric phases (take-off and HOVER, LAND): an EE-centric cost leaves
-        the base height free, and a 10-DoF vehicle can hold the EE goal from many heights."""
+        the base height free, and a 10-DoF vehicle can hold the EE goal from many heights.
+        ``publisher_priority``: SCHED_FIFO priority of the outbox's publisher threads (0: normal;
+        give it just below the loop's when the loop runs real-time)."""
         if initial_mode not in (Mode.DISARMED, Mode.HOVER):
             raise ValueError(f"initial mode must be DISARMED or HOVER, got {initial_mode}")
         self.params = params
@@ -138,7 +141,7 @@ class OnboardService:
         )
         self.inbox = Inbox({keys.ee_target: TARGET_CAPACITY, keys.mode_cmd: MODE_CAPACITY})
         self.limiter = RejectionLimiter()
-        self.outbox = Outbox()
+        self.outbox = Outbox(priority=publisher_priority)
         self.superseded_targets = 0
         """Targets not checked because a newer one arrived in the same tick."""
         self._goal: Goal | None = None
@@ -178,7 +181,7 @@ class OnboardService:
                     express=d.lane == "fast",  # state: no batching delay
                 )
                 self._pub[name] = pub
-                self.outbox.add(name, d.lane, pub.put)
+                self.outbox.add(name, d.lane, pub.put, realtime=d.realtime)
             self.outbox.start()
             self.inbox.attach(s)
             self._token = s.liveliness().declare_token(k.alive)

@@ -19,6 +19,8 @@ class Delivery:
     """Zenoh congestion control on a congested link."""
     priority: Literal["real_time", "interactive_high", "data"]
     """Zenoh priority: each has its own transmission queue on a link."""
+    realtime: bool = True
+    """The lane's thread runs under SCHED_FIFO just below a real-time loop (else normal)."""
 
 
 # Onboard -> ground, per topic. Nothing here may wait: DROP everywhere, because BLOCK makes a
@@ -29,7 +31,9 @@ DELIVERY: dict[str, Delivery] = {
     "state": Delivery("fast", True, "drop", "real_time"),
     "telemetry": Delivery("fast", True, "drop", "real_time"),
     # 30-50 kB each: their own lane, so a frame stuck in a congested queue delays no state.
-    "camera": Delivery("camera", True, "drop", "data"),
+    # Normal priority: a FIFO thread waiting in puts of large frames to a congested peer used
+    # the real-time budget the loop needs.
+    "camera": Delivery("camera", True, "drop", "data", realtime=False),
     # Answers to commands and onboard events must not be lost to a slow moment: they queue
     # (bounded, drops counted, rejections dropped first) on their own priority queue, which
     # state and frames never fill.

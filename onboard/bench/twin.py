@@ -80,6 +80,7 @@ def _loop(params, seconds: float) -> dict[str, float]:
         base_controller=BaselineController(params),
         session=session,
         initial_mode=Mode.HOVER,
+        publisher_priority=DEFAULT_RT_PRIORITY - 1,  # as `flyinghand onboard` runs them
     )
     periods: list[float] = []
     ticks: list[float] = []
