@@ -5,6 +5,8 @@ Plain classes, no UI: the viser layer (``flyinghand.webui``) only wires them to 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
 
@@ -83,3 +85,31 @@ def link_health(tel: msg.Telemetry) -> str | None:
     )
     parts = [f"{n} {what}" for n, what in counts if n]
     return "onboard link: " + ", ".join(parts) if parts else None
+
+
+@dataclass(frozen=True)
+class Notice:
+    """Something the operator must see now (a notification), not only in the log."""
+
+    title: str
+    body: str
+    error: bool = True
+
+
+FAILSAFES = (msg.StatusCode.TARGET_STALE, msg.StatusCode.LINK_LOST)
+
+
+def status_notice(status: msg.Status, mode_key: str, target_key: str) -> Notice | None:
+    """The notification a status from onboard deserves, None for one the log is enough for:
+    refused mode requests and rejected targets (with onboard's reason), failsafes that took
+    the vehicle out of the operator's hands, and the landing's end."""
+    if status.ref_key == mode_key and not status.accepted:
+        return Notice("Refused by the vehicle", status.reason)
+    if status.ref_key == target_key and not status.accepted:
+        extra = f" (+{status.suppressed} like it)" if status.suppressed else ""
+        return Notice("Target rejected", f"[{status.code}] {status.reason}{extra}")
+    if status.code in FAILSAFES:
+        return Notice(f"Failsafe: {status.mode}", status.reason)
+    if status.code is msg.StatusCode.MODE_CHANGED:
+        return Notice(f"Vehicle {status.mode}", status.reason, error=False)
+    return None

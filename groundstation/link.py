@@ -14,6 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
+from flyinghand.groundstation.targetrelay import TargetRelay
 from flyinghand.groundstation.telemetry import LatencyMonitor
 from flyinghand.shared import messages as msg
 from flyinghand.shared.keys import Keys
@@ -60,8 +61,12 @@ class VehicleLink:
     ) -> None:
         self.keys = keys
         self.source = source
+        self.transport = transport
         self._t0 = time.monotonic()
         self.session = open_session(transport)
+        self._streaming = False
+        self.relay: TargetRelay | None = None
+        """Where targets go, once ``start_relay`` ran (else this session's publisher)."""
         self._lock = threading.Lock()
         self.state = Stream()
         self.telemetry = Stream()
@@ -129,19 +134,34 @@ class VehicleLink:
         gripper: float = 0.0,
     ) -> int:
         self._seq += 1
-        self._target_pub.put(
-            msg.encode(
-                msg.EETarget(
-                    seq=self._seq,
-                    stamp=self.now(),
-                    ee_pos=ee_pos,
-                    ee_quat=ee_quat,
-                    gripper=gripper,
-                    source=self.source,
-                )
+        payload = msg.encode(
+            msg.EETarget(
+                seq=self._seq,
+                stamp=self.now(),
+                ee_pos=ee_pos,
+                ee_quat=ee_quat,
+                gripper=gripper,
+                source=self.source,
             )
         )
+        if self.relay is not None:
+            self.relay.send(payload)
+            self._streaming = True
+        else:
+            self._target_pub.put(payload)
         return self._seq
+
+    def stop_targets(self) -> None:
+        """Nothing to stream for now (the relay stops repeating the last target)."""
+        if self.relay is not None and self._streaming:
+            self.relay.stop()
+            self._streaming = False
+
+    def start_relay(self, period_s: float) -> TargetRelay:
+        """Send targets through a process of their own from now on (see ``targetrelay``)."""
+        if self.relay is None:
+            self.relay = TargetRelay(self.transport, self.keys.ee_target, period_s)
+        return self.relay
 
     def send_mode(self, request: msg.ModeRequest) -> int:
         self._seq += 1
@@ -169,6 +189,9 @@ class VehicleLink:
             time.sleep(0.01)
 
     def close(self) -> None:
+        if self.relay is not None:
+            self.relay.close()
+            self.relay = None
         for s in self._subs:
             s.undeclare()
         self._target_pub.undeclare()

@@ -14,7 +14,11 @@ from flyinghand.onboard.service import OnboardService
 from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.messages import Mode
-from flyinghand.shared.realtime import freeze_startup_heap, take_realtime_priority
+from flyinghand.shared.realtime import (
+    freeze_startup_heap,
+    promote_threads,
+    take_realtime_priority,
+)
 from flyinghand.shared.transport import DEFAULT_ENDPOINT, TransportConfig, open_session
 from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH, VehicleParams, load_vehicle_params
 
@@ -168,6 +172,11 @@ def run_onboard(args: argparse.Namespace) -> int:
         )
         freeze_startup_heap()
         if args.clock == "realtime" and args.rt_priority > 0:
+            # Zenoh's receive threads fill the inbox's rings: at normal priority, beside a
+            # software-rendering browser and the twin's renderers on a 2-core machine, they
+            # were late enough that onboard saw no target for 0.3 s while the ground put one
+            # every 40 ms (a HOLD every ~20 s). Only those: its send threads stay normal.
+            promote_threads("rx-", max(1, args.rt_priority - 2), "zenoh receive thread")
             take_realtime_priority(args.rt_priority, "control loop")
         service.run(duration=args.duration)
     except KeyboardInterrupt:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import gc
 import logging
 import os
+import threading
+import time
 
 log = logging.getLogger(__name__)
 
@@ -32,3 +34,39 @@ def freeze_startup_heap() -> None:
     start-up is done (garbage created before it is never freed)."""
     gc.collect()
     gc.freeze()
+
+
+def promote_threads(prefix: str, priority: int, what: str, period_s: float = 0.5) -> None:
+    """Run every thread of this process whose name starts with ``prefix`` — now, and each one
+    started later — under SCHED_FIFO at ``priority``, from a watcher thread that looks every
+    ``period_s``. For threads a library starts on its own schedule (Zenoh starts its receive
+    threads when the first peer connects), so that only those, not all the library's threads,
+    run real-time."""
+    done: set[int] = set()
+
+    def scan() -> None:
+        for tid in os.listdir("/proc/self/task"):
+            t = int(tid)
+            if t in done:
+                continue
+            try:
+                with open(f"/proc/self/task/{tid}/comm") as f:
+                    name = f.read().strip()
+            except OSError:
+                continue  # the thread ended meanwhile
+            if not name.startswith(prefix):
+                continue
+            done.add(t)
+            try:
+                os.sched_setscheduler(t, os.SCHED_FIFO, os.sched_param(priority))
+            except (PermissionError, OSError) as exc:
+                log.warning("%s %s stays at normal priority (%s)", what, name, exc)
+                continue
+            log.info("%s %s at SCHED_FIFO priority %d", what, name, priority)
+
+    def watch() -> None:
+        while True:
+            scan()
+            time.sleep(period_s)
+
+    threading.Thread(target=watch, name=f"promote-{prefix}", daemon=True).start()

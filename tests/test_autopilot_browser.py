@@ -75,15 +75,15 @@ def autopilot_flight(tiny_policy_run, tmp_path_factory):
     # here the ground station's sender is under test (Chromium is niced by launch_chromium).
     link = VehicleLink(TransportConfig(connect=(endpoint,)))
     sent: list[tuple[float, np.ndarray, np.ndarray, bool]] = []
-    """(time, position, quaternion, autopilot engaged around this send) per sent target."""
+    """(time, position, quaternion, the autopilot's target) per sent target."""
     stations: list[GroundStation] = []
     send = link.send_target
 
     def logged_send(pos, quat=(1.0, 0.0, 0.0, 0.0), gripper=0.0) -> int:
-        before = bool(stations) and stations[0].autopilot.engaged
+        # Called inside the station's send, after it chose whose target this is.
+        flown = bool(stations) and stations[0].sending_from_autopilot
         seq = send(pos, quat, gripper)
-        engaged = before or stations[0].autopilot.engaged
-        sent.append((time.monotonic(), np.array(pos), np.array(quat), engaged))
+        sent.append((time.monotonic(), np.array(pos), np.array(quat), flown))
         return seq
 
     link.send_target = logged_send

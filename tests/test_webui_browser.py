@@ -4,7 +4,6 @@ onboard service (twin, realtime) in another process, over Zenoh on 127.0.0.1."""
 from __future__ import annotations
 
 import contextlib
-import os
 import shutil
 import time
 from pathlib import Path
@@ -60,11 +59,9 @@ def flight(tmp_path_factory):
     # into a crash before the test could fly. (MUJOCO_GL comes from conftest's environment.)
     processes = contextlib.ExitStack()
     onboard, endpoint = processes.enter_context(onboard_process(*ONBOARD_OPTS))
-    # The onboard loop flies a realtime simulation: on these two shared cores it must not lose
-    # the CPU to the ground station, Playwright's driver and Chromium's software WebGL, which
-    # all start after this and inherit the lower priority (on a real vehicle they are on
-    # another machine).
-    os.nice(5)
+    # Not niced: the onboard loop, its publishers and its Zenoh threads run SCHED_FIFO, and the
+    # ground's target stream has its own real-time process; a niced station lost its browser's
+    # hold events to the twin's renderers (Chromium is niced by launch_chromium).
     link = VehicleLink(TransportConfig(connect=(endpoint,)))
     host_pad = HostGamepad()
     host_pad.start()

@@ -87,7 +87,9 @@ def test_follows_targets_with_state_at_100hz_and_cameras_at_the_set_rate(onboard
     assert np.linalg.norm(np.array(state.ee_pos) - goal) < 0.05
     assert state.target_ack_seq > 0
     state_rate = (link.state.count - n0) / elapsed
-    assert abs(state_rate - 100.0) / 100.0 < 0.05, f"state at {state_rate:.1f} Hz"
+    tel = link.telemetry.latest
+    why = f"overruns {tel.overruns}, late {tel.late_ticks}, superseded {tel.messages_superseded}"
+    assert abs(state_rate - 100.0) / 100.0 < 0.05, f"state at {state_rate:.1f} Hz ({why})"
     for cam in ("base", "ee"):
         rate = (link.cameras[cam].count - c0.get(cam, 0)) / elapsed
         assert abs(rate - 20.0) < 2.0, f"camera {cam} at {rate:.1f} Hz"

@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 import viser
+from flyinghand.groundstation.arbiter import TargetArbiter, TargetLimits
 from flyinghand.groundstation.autopilot.handover import (
     Autopilot,
     AutopilotError,
     HandoverConfig,
-    Pose,
     link_snapshot,
     pad_touched,
 )
@@ -36,17 +36,18 @@ from flyinghand.groundstation.cockpit import (
     link_health,
     link_lost,
     operator_message,
+    status_notice,
 )
 from flyinghand.groundstation.framegate import FrameGate, parse_shown
 from flyinghand.groundstation.hostpad import HostGamepad
 from flyinghand.groundstation.lease import ControlLease, LeaseError
 from flyinghand.groundstation.link import Stream, VehicleLink
 from flyinghand.groundstation.recorder import Command, EpisodeRecording
+from flyinghand.groundstation.sendclock import SendClock, stream_figures
 from flyinghand.groundstation.telemetry import PLOTS, TelemetryHistory
-from flyinghand.groundstation.teleop import PadState, PressEdge, TargetJog, choose_pad
+from flyinghand.groundstation.teleop import PadState, PressEdge, choose_pad
 from flyinghand.onboard.safety import SafetyConfig
 from flyinghand.shared import messages as msg
-from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix
 from flyinghand.shared.vehicle import VehicleParams
 from flyinghand.webui.autopilotpanel import AutopilotPanel
@@ -60,8 +61,6 @@ CAMERAS = ("base", "ee")
 PLOT_HZ = 4.0
 """Plots redraw at this rate: enough to read a trend, cheap for a software-rendered browser."""
 _COLOURS = ("#e8590c", "#1c7ed6", "#2f9e44")
-FOLLOW_MODES = (Mode.DISARMED, Mode.LAND, Mode.ESTOP)
-"""In these modes the target follows the vehicle's EE, so tracking starts without a jump."""
 
 _BROWSER_GLUE = """
 (() => {
@@ -188,6 +187,8 @@ class GroundStation:
         self.recording = recording
         self.record = None if recording is None else RecordPanel(recording, self.lease, task)
         self.pad_source = "none"
+        self.sending_from_autopilot = False
+        """Whether the target being sent now is the autopilot's (set before each send)."""
         self.server = viser.ViserServer(host=host, port=port, label="flyinghand ground station")
         self.host, self.port = host, self.server.get_port()
         # Behind and above the vehicle's start, looking towards the task table (the wall is on
@@ -237,9 +238,19 @@ class GroundStation:
         self._log: list[str] = []
         self.panels: dict[int, ClientPanel] = {}
         self._lock = threading.Lock()
-        self.jog = TargetJog(np.array([0.0, 0.0, 1.3]), np.eye(3))
-        self.target_ready = False
+        self.arbiter = TargetArbiter(
+            TargetLimits(
+                safety.workspace_lo,
+                safety.workspace_hi,
+                safety.max_ref_speed,
+                safety.max_ref_ang_speed,
+                self.period,
+            )
+        )
+        self.send_clock = SendClock(self.period)
+        self._send_lock = threading.Lock()  # held only around one send: never by UI work
         self.last_gizmo_seq = -1
+        self._gizmo_hint_at = -1e9
         """seq of the target sent for the newest gizmo update (for latency measurements)."""
         self.scene.gizmo.on_update(self._on_gizmo)
         self.server.on_client_connect(self._on_connect)
@@ -252,10 +263,20 @@ class GroundStation:
 
     # --- lifecycle -------------------------------------------------------------------------
     @property
+    def jog(self):
+        """The operator's requested target (the arbiter's jog)."""
+        return self.arbiter.jog
+
+    @property
+    def target_ready(self) -> bool:
+        return self.arbiter.ready
+
+    @property
     def url(self) -> str:
         return f"http://{self.host}:{self.port}/?token={self.lease.token}"
 
     def start(self) -> None:
+        self.link.start_relay(self.period)
         self.autopilot.start()
         self._thread.start()
         self._sender.start()
@@ -395,7 +416,6 @@ class GroundStation:
         travel on different Zenoh publishers (different priorities), so the mode may overtake
         the target: send the target first and wait (briefly) until onboard has accepted it.
         """
-        self._follow_vehicle(force=True)
         seq = self._send_target()
         deadline = time.monotonic() + ack_timeout_s
         while seq > 0 and time.monotonic() < deadline:
@@ -418,15 +438,16 @@ class GroundStation:
             self.recording.event("estop_sent", why)
 
     def command(self) -> Command | None:
-        """The target being commanded now (the recorder's action), None while none is."""
-        if self.lease.holder is None or not self.target_ready:
+        """The target being commanded now (the recorder's action: the shaped target that is
+        sent), None while none is."""
+        sent = self.arbiter.current()
+        if self.lease.holder is None or sent is None:
             return None
-        with self._lock:
-            return Command(
-                tuple(float(v) for v in self.jog.pos),  # type: ignore[arg-type]
-                tuple(float(v) for v in matrix_to_quat(self.jog.R)),  # type: ignore[arg-type]
-                float(self.jog.gripper),
-            )
+        return Command(
+            tuple(float(v) for v in sent.pos),  # type: ignore[arg-type]
+            tuple(float(v) for v in matrix_to_quat(sent.R)),  # type: ignore[arg-type]
+            float(sent.gripper),
+        )
 
     def _on_pad(self, panel: ClientPanel) -> None:
         try:
@@ -473,23 +494,31 @@ class GroundStation:
             return
         # The gizmo was drawn at the autopilot's target (30 Hz): the drag goes on from there.
         self.hand_back("gizmo")
-        with self._lock:
-            self.jog.reset(np.array(g.position), quat_to_matrix(np.array(g.wxyz)))
-        self.target_ready = True
+        state, age = self._state()
+        self.arbiter.on_state(state, not link_lost(age))  # the newest mode, not the last tick's
+        if not self.arbiter.request(np.array(g.position), quat_to_matrix(np.array(g.wxyz))):
+            self._show_gizmo()  # not TRACKING: the target follows the EE, the gizmo goes back
+            now = time.monotonic()
+            panel = self.panels.get(event.client_id)
+            if panel is not None and now - self._gizmo_hint_at > 5.0:  # once per drag
+                self._gizmo_hint_at = now
+                self._notify(
+                    panel,
+                    "Target",
+                    "the target follows the vehicle until it tracks: press Track target first",
+                    error=False,
+                )
+            return
+        if self.arbiter.clamped:
+            self._show_gizmo()  # where the target is: inside the workspace box
         # Send at once rather than on the sender's next 33 ms slot: the operator feels this.
         self.last_gizmo_seq = self._send_target()
 
-    def _follow_vehicle(self, *, force: bool = False) -> None:
-        state, age = self._state()
-        if state is None or link_lost(age):
-            return
-        if force or state.mode in FOLLOW_MODES or not self.target_ready:
-            with self._lock:
-                self.jog.reset(np.array(state.ee_pos), quat_to_matrix(np.array(state.ee_quat)))
-            self.target_ready = True
-            g = self.scene.gizmo
-            g.position = tuple(self.jog.pos)
-            g.wxyz = tuple(matrix_to_quat(self.jog.R))
+    def _show_gizmo(self) -> None:
+        pose = self.arbiter.requested()
+        g = self.scene.gizmo
+        g.position = tuple(pose.pos)
+        g.wxyz = tuple(matrix_to_quat(pose.R))
 
     def _state(self) -> tuple[msg.VehicleState | None, float | None]:
         return self.link.state.latest, _age(self.link.state)  # type: ignore[return-value]
@@ -508,21 +537,16 @@ class GroundStation:
         fresh = [p for p in pads if p is not None and now - p.stamp <= self.jog.cfg.stale_after]
         if any(self._touched(p) for p in fresh):
             raise AutopilotError("let go of the gamepad first (touching it takes control back)")
-        if not self.target_ready:
+        current = self.arbiter.current()
+        if current is None:
             raise AutopilotError("no commanded target yet")
-        with self._lock:
-            current = Pose(self.jog.pos.copy(), self.jog.R.copy(), self.jog.gripper)
         self.autopilot.engage(current)
         self._autopilot_events()
 
     def hand_back(self, cause: str) -> None:
         """Control back to the operator (no-op unless engaged): the jog target continues from
         the autopilot's last target, so nothing jumps."""
-        last = self.autopilot.disengage(cause)
-        if last is not None:
-            with self._lock:
-                self.jog.reset(last.pos, last.R)
-                self.jog.gripper = last.gripper
+        self.arbiter.hand_back(self.autopilot.disengage(cause))
         self._autopilot_events()
 
     def _host_pad_reading(self) -> PadState | None:
@@ -548,29 +572,48 @@ class GroundStation:
             self._stop.wait(max(0.0, self.period - (time.monotonic() - now)))
 
     def _send_loop(self) -> None:
-        """Stream the commanded target at the UI rate while a browser holds control."""
-        while not self._stop.wait(self.period):
+        """Stream the target at the UI rate, on a fixed grid, while a browser holds control
+        (through the link's relay process, which covers this thread's stalls: see
+        ``targetrelay``)."""
+        due = time.monotonic()
+        while not self._stop.is_set():
+            due = self.send_clock.next_due(due, time.monotonic())
+            if self._stop.wait(max(0.0, due - time.monotonic())):
+                return
             try:
                 self._send_target()
             except Exception as e:  # a closed session at shutdown; never kill the thread
                 self._log_line(f"send error: {e!r}")
 
     def _send_target(self) -> int:
-        """Send the commanded target if a browser holds control; returns its seq (-1: none)."""
-        _, age = self._state()
-        if self.lease.holder is None or not self.target_ready or link_lost(age):
+        """Send the arbiter's target if a browser holds control; returns its seq (-1: none)."""
+        state, age = self._state()
+        lost = link_lost(age)
+        self.arbiter.on_state(state, not lost)
+        if self.lease.holder is None or lost:
             if self.autopilot.engaged:
-                self.hand_back("link lost" if link_lost(age) else "no browser has control")
+                self.hand_back("link lost" if lost else "no browser has control")
+            # No browser in control: the stream stops now. No state seen here: perhaps only
+            # this process was starved of the CPU, so the relay's keep-alive decides (it
+            # repeats the last target for at most 1 s, then goes quiet by itself).
+            if self.lease.holder is None:
+                self.link.stop_targets()
             return -1
-        with self._lock:
-            if self.autopilot.engaged:
-                out = self.autopilot.target(time.monotonic())
-                if out is not None:  # the jog follows: command() is what is sent
-                    self.jog.reset(out.pos, out.R)
-                    self.jog.gripper = out.gripper
-            pos, R, grip = self.jog.pos.copy(), self.jog.R.copy(), self.jog.gripper
+        now = time.monotonic()
+        out = self.autopilot.target(now) if self.autopilot.engaged else None
+        with self._send_lock:  # one sender at a time (the gizmo sends at once, from its callback)
+            outgoing = self.arbiter.next(now, autopilot=out)
+            if outgoing is None:
+                self.link.stop_targets()
+                return -1
+            # Decided here, not read from ``autopilot.engaged`` later: a hand-back on another
+            # thread between the autopilot's step and the send would mislabel this target.
+            self.sending_from_autopilot = outgoing.from_autopilot
+            pose = outgoing.pose
             return self.link.send_target(
-                tuple(float(v) for v in pos), tuple(float(v) for v in matrix_to_quat(R)), grip
+                tuple(float(v) for v in pose.pos),
+                tuple(float(v) for v in matrix_to_quat(pose.R)),
+                pose.gripper,
             )
 
     def _tick(self, now: float, dt: float) -> None:
@@ -586,7 +629,7 @@ class GroundStation:
         with self.server.atomic():
             if state is not None and not lost:
                 self.scene.show_state(state)
-                self._follow_vehicle()
+            self.arbiter.on_state(state, not lost)
             tel = self.link.telemetry.latest
             if isinstance(tel, msg.Telemetry):
                 self.scene.show_horizon(tel)
@@ -603,15 +646,13 @@ class GroundStation:
         if self.autopilot.engaged and self._touched(pad):
             self.hand_back(f"gamepad ({self.pad_source})")
         self._autopilot_events()  # the autopilot's own hand-backs (mode change, policy error)
-        with self._lock:
-            moved = panel is not None and self.jog.step(pad, now, dt)
-        moved = moved or self.autopilot.engaged  # the gizmo shows the autopilot's target
-        if moved:
-            g = self.scene.gizmo
-            g.position = tuple(self.jog.pos)
-            g.wxyz = tuple(matrix_to_quat(self.jog.R))
-        if holder is not None and self.target_ready and not lost:
-            self.scene.show_commanded(self.jog.pos)
+        moved = panel is not None and self.arbiter.step_jog(pad, now, dt)
+        # The gizmo shows the requested target: the autopilot's, the EE's outside TRACKING.
+        if moved or self.autopilot.engaged or self.arbiter.streaming or not self.arbiter.ready:
+            self._show_gizmo()
+        sent = self.arbiter.current()
+        if holder is not None and sent is not None and not lost:
+            self.scene.show_commanded(sent.pos)
         self._show_status(state, age, tel)
         self.autopilot_panel.show()
         self._show_messages()
@@ -687,6 +728,11 @@ class GroundStation:
             parts.append(f"EE error {100 * tel.ee_error_m:.1f} cm")
             parts.append(f"{tel.controller} solve {tel.solve_ms:.1f} ms")
             health = link_health(tel)
+            stream = self.stream_summary()
+            if stream is not None:
+                parts.append(stream)
+            if self.arbiter.clamped:
+                parts.append("**target clamped to the workspace box**")
             if health is not None:
                 parts.append(health)
         rates = [
@@ -701,12 +747,38 @@ class GroundStation:
             parts.append("gamepad: browser")
         self.status_line.content = " · ".join(parts)
 
+    def stream_summary(self) -> str | None:
+        """The target stream onboard receives, as one line (None until it has run)."""
+        relay = self.link.relay
+        fig = None if relay is None else stream_figures(relay.put_times())
+        if fig is None:
+            return None
+        return (
+            f"target stream {fig['rate_hz']:.0f} Hz (period p99 {fig['period_ms_p99']:.0f} ms, "
+            f"max {fig['period_ms_max']:.0f} ms; {relay.repeats} repeats)"
+        )
+
     def _show_messages(self) -> None:
         total, statuses = self.link.status_total, list(self.link.statuses)
         new = statuses[len(statuses) - min(total - self._status_seen, len(statuses)) :]
+        keys = self.link.keys
         for st in new:
             if not st.accepted or st.code == msg.StatusCode.MODE_CHANGED:
                 self._log_line(operator_message(st))
+            notice = status_notice(st, keys.mode_cmd, keys.ee_target)
+            if notice is not None:
+                # Failsafes and landings to every browser; refusals to the one commanding.
+                targets = (
+                    list(self.panels.values())
+                    if st.ref_key == ""
+                    else [
+                        p
+                        for p in self.panels.values()
+                        if self.lease.is_controller(p.client.client_id)
+                    ]
+                )
+                for p in targets:
+                    self._notify(p, notice.title, notice.body, error=notice.error)
         self._status_seen = total
         self.messages.content = "\n\n".join(self._log[-6:])
 

@@ -21,9 +21,6 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
-import pickle
-import select
-import socket
 import time
 from dataclasses import dataclass
 
@@ -31,6 +28,7 @@ import cv2
 import mujoco
 import numpy as np
 from flyinghand.onboard.backend import CameraImage
+from flyinghand.shared.channel import Channel
 from flyinghand.shared.rotations import Array
 from flyinghand.shared.vehicle import CameraParams
 
@@ -97,42 +95,6 @@ class _Renderer:
     def close(self) -> None:
         for r in self.renderers.values():
             r.close()
-
-
-MAX_MESSAGE_BYTES = 4 << 20
-"""Largest message either way (a 640x480 JPEG is 10-100 kB): the sockets' buffers are sized
-for it, so a datagram always fits whole."""
-
-
-class Channel:
-    """One end of a message socket pair: each message arrives whole or not at all."""
-
-    def __init__(self, sock: socket.socket) -> None:
-        self.sock = sock
-
-    @staticmethod
-    def pair() -> tuple[Channel, Channel]:
-        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        for s in (a, b):
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, MAX_MESSAGE_BYTES)
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, MAX_MESSAGE_BYTES)
-        return Channel(a), Channel(b)
-
-    def send(self, obj: object) -> None:
-        self.sock.sendall(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
-
-    def poll(self, timeout: float = 0.0) -> bool:
-        return bool(select.select([self.sock], [], [], timeout)[0])
-
-    def recv(self) -> object:
-        """The next message (blocks until one is there); EOFError once the peer is gone."""
-        data = self.sock.recv(MAX_MESSAGE_BYTES)
-        if not data:
-            raise EOFError("the other end closed")
-        return pickle.loads(data)
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 def _render_process(
