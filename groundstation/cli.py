@@ -258,6 +258,22 @@ def _parser() -> argparse.ArgumentParser:
         help="comma-separated: slow-subscriber, flood (default both)",
     )
     lnk.add_argument("--seconds", type=float, default=30.0, help="slow-subscriber watch window (s)")
+    stream = bench_sub.add_parser(
+        "stream",
+        help="the operator's target stream vs onboard's 0.3 s target timeout, with a browser",
+        description="flyinghand sim's stack (twin hovering, MPC + L1, both cameras at 30 Hz) and "
+        "one headless Chromium with the 3D view and both feeds, dragging the target gizmo round "
+        "a circle while the vehicle tracks: target-stale HOLDs, the stream's period onboard "
+        "receives (p50/p99/max) and the station's own, EE error, camera frames shown.",
+    )
+    stream.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    stream.add_argument("--seconds", type=float, default=600.0, help="tracking window (s)")
+    stream.add_argument(
+        "--controller", choices=["mpc", "baseline"], default="mpc", help="onboard controller"
+    )
+    stream.add_argument(
+        "--browser-nice", type=int, default=15, help="niceness of the browser (0-19)"
+    )
     lat = bench_sub.add_parser(
         "latency",
         help="gizmo -> onboard latency and camera capture -> browser latency",
@@ -366,6 +382,10 @@ def main(argv: list[str] | None = None) -> int:
             from flyinghand.onboard.bench.link import run_bench_link
 
             return run_bench_link(args)
+        if args.command == "bench" and args.bench == "stream":
+            from flyinghand.webui.streambench import run_bench_stream
+
+            return run_bench_stream(args)
         if args.command == "bench" and args.bench == "latency":
             from flyinghand.webui.bench import run_bench_latency
 

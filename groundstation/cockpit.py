@@ -5,6 +5,7 @@ Plain classes, no UI: the viser layer (``flyinghand.webui``) only wires them to 
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 from flyinghand.shared import messages as msg
@@ -16,12 +17,13 @@ class HoldConfirm:
 
     Fed by the browser's hold events (viser sends them at ``hz`` while the pointer is down):
     a gap of more than ``gap_s`` means the button was released, and the count starts again.
-    The gap allows for a busy browser or link delivering the events unevenly (two periods
-    were too tight for a software-rendering browser on a loaded machine: holds never
-    confirmed); the price is that a release and a new press within it count as one hold.
+    The gap allows for a busy browser or link delivering the events unevenly: asked for at
+    10 Hz, a software-rendering Chromium at 1280x720 on a loaded 2-core machine sent them
+    0.3-0.5 s apart, and with a 0.4 s gap no hold confirmed. The price is that a release and
+    a new press within it count as one hold. ``missed`` reports a hold let go too soon.
     """
 
-    def __init__(self, hold_s: float = 1.0, hz: float = 10.0, gap_s: float = 0.4) -> None:
+    def __init__(self, hold_s: float = 1.0, hz: float = 10.0, gap_s: float = 0.6) -> None:
         self.hold_s = hold_s
         self.gap_s = max(gap_s, 2.0 / hz)
         self._start: float | None = None
@@ -37,6 +39,13 @@ class HoldConfirm:
             self._fired = True
             return True
         return False
+
+    def missed(self, now: float) -> float | None:
+        """Once per hold released before it fired: how long it was held (s); else None."""
+        if self._start is None or self._fired or now - self._last <= self.gap_s:
+            return None
+        held, self._start = self._last - self._start, None
+        return held
 
     def progress(self, now: float) -> float:
         if self._start is None or now - self._last > self.gap_s:
@@ -113,3 +122,31 @@ def status_notice(status: msg.Status, mode_key: str, target_key: str) -> Notice 
     if status.code is msg.StatusCode.MODE_CHANGED:
         return Notice(f"Vehicle {status.mode}", status.reason, error=False)
     return None
+
+
+class OperatorLog:
+    """The station's message list: newest first, a repeated line kept once with a count (a
+    burst of the same rejection must not push out the messages that matter)."""
+
+    def __init__(self, keep: int = 50) -> None:
+        self.keep = keep
+        self._entries: list[list] = []  # [text, count, wall-clock time], newest last
+
+    def add(self, text: str, now: float) -> None:
+        for i, entry in enumerate(self._entries):
+            if entry[0] == text:
+                entry[1] += 1
+                entry[2] = now
+                self._entries.append(self._entries.pop(i))
+                return
+        self._entries.append([text, 1, now])
+        del self._entries[: -self.keep]
+
+    def lines(
+        self, n: int, fmt=lambda t: time.strftime("%H:%M:%S", time.localtime(t))
+    ) -> list[str]:
+        out = []
+        for text, count, t in reversed(self._entries[-n:]):
+            times = f" (×{count})" if count > 1 else ""
+            out.append(f"`{fmt(t)}` {text}{times}")
+        return out

@@ -48,11 +48,15 @@ class FrameGate:
             self.latency_ms.append(latency_ms)
 
     def shown_rate_hz(self, now: float, window_s: float = 2.0) -> float:
-        recent = [t for t in self._shown_at if now - t <= window_s]
+        # Copied first (list() does not let go of the GIL): the browser's reports append from
+        # viser's thread while the UI reads, and iterating the deque itself raised
+        # "deque mutated during iteration" into the operator's log.
+        recent = [t for t in list(self._shown_at) if now - t <= window_s]
         return 0.0 if len(recent) < 2 else (len(recent) - 1) / (recent[-1] - recent[0])
 
     def latency_p50_ms(self) -> float | None:
-        return float(np.median(self.latency_ms)) if self.latency_ms else None
+        latency = list(self.latency_ms)
+        return float(np.median(latency)) if latency else None
 
 
 def parse_shown(report: str) -> tuple[str, int, float]:

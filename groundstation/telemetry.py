@@ -51,13 +51,21 @@ class LatencyMonitor:
         """Forget the sequence (the link was reopened: seqs start again)."""
         self._last_seq = -1
 
+    def _samples(self) -> list[float]:
+        # A copy first: the link's callback thread appends while the UI reads, and numpy's
+        # conversion of a deque can let it in mid-way ("deque mutated during iteration",
+        # which reached the operator's log); list() copies without letting go of the GIL.
+        return list(self.samples)
+
     def percentile(self, q: float) -> float | None:
-        return float(np.percentile(self.samples, q)) if self.samples else None
+        samples = self._samples()
+        return float(np.percentile(samples, q)) if samples else None
 
     def jitter_ms(self) -> float | None:
-        if len(self.samples) < 2:
+        samples = self._samples()
+        if len(samples) < 2:
             return None
-        return float(np.mean(np.abs(np.diff(np.asarray(self.samples)))))
+        return float(np.mean(np.abs(np.diff(samples))))
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,11 @@
 import json
+import os
 import re
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -130,3 +134,40 @@ def test_bench_recording_prints_a_table_and_writes_json(tmp_path):
     assert 0 < figures["frames"] <= figures["frames_expected_at_50hz"] + 5
     assert figures["mb_per_minute"] > 0
     assert (tmp_path / "dataset" / "meta" / "info.json").exists()
+
+
+def _cmdline(pid: str) -> bytes:
+    return Path(f"/proc/{pid}/cmdline").read_bytes()
+
+
+def test_sim_stays_up_when_the_onboard_service_dies(free_port):
+    """A crashed twin is reported in the terminal, and the ground station keeps serving (the
+    page shows LINK LOST and offers a restart) until the operator quits."""
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    sim = subprocess.Popen(
+        [*CLI, "sim", "--clock", "lockstep", "--no-cameras", "--port", "0", "--listen", endpoint],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while "ground station: open" not in (line := sim.stdout.readline()):
+            assert line and time.monotonic() < deadline, "sim printed no URL"
+        children = Path(f"/proc/{sim.pid}/task/{sim.pid}/children").read_text().split()
+        onboard = [
+            int(c) for c in children if b"onboard" in Path(f"/proc/{c}/cmdline").read_bytes()
+        ]
+        assert len(onboard) == 1, children
+        os.kill(onboard[0], signal.SIGKILL)
+        deadline = time.monotonic() + 10
+        while "the onboard service exited" not in (line := sim.stderr.readline()):
+            assert line and time.monotonic() < deadline, "no word of the onboard service's end"
+        assert "code -9" in line and "stays up" in line and "Restart the twin" in line
+        time.sleep(2.0)
+        assert sim.poll() is None, "sim exited with its onboard service"
+        sim.send_signal(signal.SIGTERM)
+        assert sim.wait(timeout=30) == 1  # the vehicle it ran died: not a clean run
+    finally:
+        if sim.poll() is None:
+            sim.kill()

@@ -15,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 from flyinghand.groundstation.lease import new_token
 from flyinghand.groundstation.link import VehicleLink
@@ -87,7 +87,9 @@ def _scene(args: argparse.Namespace) -> dict | None:
     return {"task": name, "seed": args.seed, "layout": make_task(name, args.seed).layout}
 
 
-def open_station(args: argparse.Namespace, connect: list[str]):
+def open_station(
+    args: argparse.Namespace, connect: list[str], restart_vehicle: Callable[[], str] | None = None
+):
     from flyinghand.webui.station import GroundStation
 
     params = load_vehicle_params(args.params)
@@ -124,6 +126,7 @@ def open_station(args: argparse.Namespace, connect: list[str]):
         task=args.task,
         playback=args.playback,
         policy=args.policy,
+        restart_vehicle=restart_vehicle,
     )
     stations.append(station)
     station.start()
@@ -179,6 +182,48 @@ def onboard_process(*options: str, quiet: bool = False) -> Iterator[tuple[subpro
         proc.wait(timeout=10)
 
 
+class OnboardChild:
+    """``flyinghand sim``'s onboard service: a child process that can die (a crash, a kill)
+    and be started again from the page, while the ground station stays up."""
+
+    def __init__(self, cmd: list[str]) -> None:
+        self.cmd = cmd
+        self.proc = subprocess.Popen(cmd)
+        self.reported = False
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def check(self) -> None:
+        """Say once, in the terminal, that the onboard service exited and what happens now."""
+        if self.alive() or self.reported or self.proc.returncode == 0:
+            return  # (0: a --duration run that ended)
+        self.reported = True
+        print(
+            f"flyinghand sim: the onboard service exited with code {self.proc.returncode} "
+            "(its output is above). The ground station stays up and shows LINK LOST; restart "
+            "the twin from the page (Restart the twin), or press Ctrl-C to quit.",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def restart(self) -> str:
+        if self.alive():
+            return "the twin is running"
+        self.proc = subprocess.Popen(self.cmd)
+        self.reported = False
+        print("flyinghand sim: onboard service restarted", file=sys.stderr, flush=True)
+        return "the twin is starting again (it starts on the ground, disarmed)"
+
+    def stop(self) -> None:
+        if self.alive():
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
 def run_sim(args: argparse.Namespace) -> int:
     endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
     cmd = onboard_command()
@@ -202,29 +247,31 @@ def run_sim(args: argparse.Namespace) -> int:
         cmd += ["--scene", args.scene]
     if args.duration is not None:
         cmd += ["--duration", str(args.duration)]
-    onboard = subprocess.Popen(cmd)
+    onboard = OnboardChild(cmd)
     try:
         time.sleep(0.5)
-        if onboard.poll() is not None:
-            if onboard.returncode == 0:
+        if not onboard.alive():
+            if onboard.proc.returncode == 0:
                 return 0  # a short --duration already ran out
             print(
-                f"flyinghand sim: the onboard service exited ({onboard.returncode})",
+                f"flyinghand sim: the onboard service exited ({onboard.proc.returncode}) before "
+                "the ground station started: see its error above",
                 file=sys.stderr,
             )
             return 1
-        link, station = open_station(args, [endpoint])
+        link, station = open_station(args, [endpoint], restart_vehicle=onboard.restart)
         print(f"ground station: open {station.url}", flush=True)
         try:
-            _serve_until_signal(lambda: onboard.poll() is None)
+            # A --duration run ends with the onboard service; otherwise only a signal ends it.
+            def keep_serving() -> bool:
+                onboard.check()
+                return args.duration is None or onboard.alive()
+
+            _serve_until_signal(keep_serving)
         finally:
             station.close()
             link.close()
     finally:
-        if onboard.poll() is None:
-            onboard.send_signal(signal.SIGTERM)
-            try:
-                onboard.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                onboard.kill()
-    return 0 if onboard.returncode in (0, -signal.SIGTERM) else 1
+        onboard.stop()
+    code = onboard.proc.returncode
+    return 0 if code in (0, -signal.SIGTERM, None) else 1

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from flyinghand.groundstation.autopilot.handover import (
 )
 from flyinghand.groundstation.cockpit import (
     HoldConfirm,
+    OperatorLog,
     arm_readiness,
     link_health,
     link_lost,
@@ -48,6 +50,7 @@ from flyinghand.groundstation.telemetry import PLOTS, TelemetryHistory
 from flyinghand.groundstation.teleop import PadState, PressEdge, choose_pad
 from flyinghand.onboard.safety import SafetyConfig
 from flyinghand.shared import messages as msg
+from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix
 from flyinghand.shared.vehicle import VehicleParams
 from flyinghand.webui.autopilotpanel import AutopilotPanel
@@ -58,6 +61,18 @@ from flyinghand.webui.scene import VehicleScene
 from viser import _messages as viser_messages
 
 CAMERAS = ("base", "ee")
+MODE_COLOUR = {
+    Mode.ESTOP: "red",
+    Mode.LAND: "orange",
+    Mode.HOLD: "yellow",
+    Mode.TRACKING: "green",
+    Mode.HOVER: "blue",
+    Mode.DISARMED: "gray",
+}
+"""The mode badge's colour: red stop, amber attention, green tracking."""
+PRIMARY_PARTS = 6
+"""Status parts in the bar at the top (mode, armed, link, control, EE, altitude); the rest
+(rates, latency, errors, link health) go under the controls."""
 PLOT_HZ = 4.0
 """Plots redraw at this rate: enough to read a trend, cheap for a software-rendered browser."""
 _COLOURS = ("#e8590c", "#1c7ed6", "#2f9e44")
@@ -173,8 +188,11 @@ class GroundStation:
         task: str = "teleop",
         playback: str | Path | None = None,
         policy: str | Path | None = None,
+        restart_vehicle: Callable[[], str] | None = None,
     ) -> None:
-        """``policy``: the Autopilot folder's policy path to start with (loaded on request)."""
+        """``policy``: the Autopilot folder's policy path to start with (loaded on request).
+        ``restart_vehicle``: starts the vehicle again (``flyinghand sim``'s twin) and says
+        what it did; offered in the page while the link is lost."""
         self.link = link
         self.params = params
         self.lease = ControlLease(token)
@@ -204,12 +222,20 @@ class GroundStation:
         self.playback = None if playback is None else EpisodePlayback(self.server, playback)
         gui = self.server.gui
         self.banner = gui.add_markdown("**connecting to the vehicle...**")
+        self._restart_vehicle = restart_vehicle
+        self.restart_button = gui.add_button("Restart the twin", color="orange", visible=False)
+        self.restart_button.on_click(self._on_restart)
+        # The mode as a large coloured badge (a button nobody can press), the status bar under it.
+        # (Enabled, or it would be drawn greyed out whatever its colour; pressing it does nothing.)
+        self.mode_badge = gui.add_button("no vehicle state", color="gray")
         self.status_line = gui.add_markdown("")
-        # Camera images are per browser (created on connect, placed here): each browser gets
-        # frames at the pace it shows them (FrameGate).
-        self._camera_order = self.status_line.order
-        self.camera_line = gui.add_markdown("")
         self.messages = gui.add_markdown("")
+        self.details_line = gui.add_markdown("")
+        """Link and controller detail, under the controls (its length varies)."""
+        # Camera images are per browser (created on connect, placed here, below the status
+        # bar, the E-STOP and the messages): each browser gets frames at the pace it shows
+        # them (FrameGate).
+        self._camera_order = self.details_line.order
         self.history = TelemetryHistory()
         with gui.add_folder("Telemetry", expand_by_default=False):
             self.plots = {key: _add_plot(gui, key) for key in PLOTS}
@@ -235,7 +261,7 @@ class GroundStation:
         self._telemetry_seen = -1
         self._next_plot = 0.0
         self._status_seen = 0
-        self._log: list[str] = []
+        self._log = OperatorLog()
         self.panels: dict[int, ClientPanel] = {}
         self._lock = threading.Lock()
         self.arbiter = TargetArbiter(
@@ -299,20 +325,22 @@ class GroundStation:
     def _on_connect(self, client: viser.ClientHandle) -> None:
         g = client.gui
         blank = np.zeros((48, 64, 3), np.uint8)
-        images = {
-            name: g.add_image(blank, label=f"{name} camera", order=self._camera_order + 0.1 * i)
-            for i, name in enumerate(CAMERAS, start=1)
-        }
-        camera_line = g.add_markdown("", order=self._camera_order + 0.5)
+        with g.add_folder("Cameras", order=self._camera_order + 0.1):
+            camera_line = g.add_markdown("")
+            images = {name: g.add_image(blank, label=f"{name} camera") for name in CAMERAS}
         frames_fields = {
             name: g.add_text(f"{name} frames shown", initial_value="", visible=False)
             for name in CAMERAS
         }
-        with g.add_folder("Control"):
+        # At the top, above the feeds and folders: always in view, whatever is scrolled.
+        estop = g.add_button("E-STOP (Esc)", color="red", order=self.status_line.order + 0.5)
+        # The controls right under the status bar, messages and the feeds below them: at
+        # 1280x720 mode, E-STOP and the mode buttons are in view together without scrolling,
+        # and a new message never moves a button from under the operator's pointer.
+        with g.add_folder("Control", order=self.status_line.order + 0.6):
             role = g.add_markdown("watch-only")
             token = g.add_text("control token", initial_value="")
             take = g.add_button("Take control", hint="replaces the browser that has control")
-            readiness = g.add_markdown("")
             buttons = {
                 "arm": g.add_button("Arm + take off (hold 1 s)", color="green"),
                 "track": g.add_button("Track target"),
@@ -321,7 +349,8 @@ class GroundStation:
                 "disarm": g.add_button("Disarm (hold 1 s)"),
                 "reset": g.add_button("Reset e-stop (hold 1 s)"),
             }
-            estop = g.add_button("E-STOP (Esc)", color="red")
+            # Texts whose length varies go under the buttons: they never move a button.
+            readiness = g.add_markdown("")
             notice = g.add_markdown("")
         record = None
         if self.record is not None:
@@ -424,6 +453,21 @@ class GroundStation:
                 break
             time.sleep(0.005)
         self.link.send_mode("track")
+
+    def _on_restart(self, event: viser.GuiEvent) -> None:
+        panel = self.panels.get(event.client.client_id) if event.client is not None else None
+        if panel is None or self._restart_vehicle is None:
+            return
+        try:
+            self.lease.require_controller(panel.client.client_id, "restarting the twin")
+        except LeaseError as e:
+            self._notify(panel, "Refused", str(e))
+            return
+        if not link_lost(self._state()[1]):
+            return  # it came back meanwhile
+        what = self._restart_vehicle()
+        self._log_line(what)
+        self._notify(panel, "Vehicle", what, error=False)
 
     def _held(self, panel: ClientPanel, request: msg.ModeRequest) -> None:
         if panel.holds[request].feed(time.monotonic()):
@@ -622,10 +666,13 @@ class GroundStation:
         state, age = self._state()
         lost = link_lost(age)
         self.banner.content = (
-            "## ⚠ LINK LOST: no state from the vehicle (it holds, then lands on its own)"
+            f"### ⚠ LINK LOST: no vehicle state for {age:.1f} s"
+            if lost and age is not None
+            else "### ⚠ LINK LOST: no vehicle state yet"
             if lost
             else ""
         )
+        self.restart_button.visible = lost and self._restart_vehicle is not None
         with self.server.atomic():
             if state is not None and not lost:
                 self.scene.show_state(state)
@@ -657,6 +704,14 @@ class GroundStation:
         self.autopilot_panel.show()
         self._show_messages()
         for p in list(self.panels.values()):
+            for request, hold in p.holds.items():
+                held = hold.missed(now)
+                if held is not None:
+                    self._notify(
+                        p,
+                        request.capitalize(),
+                        f"hold the button for 1 s (released after {held:.1f} s)",
+                    )
             ctrl = self.lease.is_controller(p.client.client_id)
             p.role.content = "**you have control**" if ctrl else "watch-only (e-stop works)"
             why = arm_readiness(state, age, ctrl)
@@ -689,19 +744,15 @@ class GroundStation:
                 # re-encode on the ground, 0.2 ms instead of 1.3 ms per 640x480 frame.
                 img._format = "jpeg"
                 img._data = jpeg
-            if frame.capture_unix_s > 0:  # age since capture, when the camera gives wall time
-                age_ms = 1e3 * (time.time() - frame.capture_unix_s)
-            else:
-                age_ms = 1e3 * (_age(stream) or 0.0)
-            parts.append(f"{name}: {stream.rate_hz():.1f} fps, {age_ms:.0f} ms old")
-        self.camera_line.content = "arriving: " + " · ".join(parts)
         for p in panels:
+            # One figure per camera, for what this browser shows: frames/s and their age.
             shown = []
             for name, gate in p.gates.items():
                 lat = gate.latency_p50_ms()
-                age = "" if lat is None else f", {lat:.0f} ms capture→shown"
-                shown.append(f"{name}: {gate.shown_rate_hz(now):.1f} fps{age}")
-            p.camera_line.content = "in this browser: " + " · ".join(shown)
+                age = "" if lat is None else f", {lat:.0f} ms after capture"
+                shown.append(f"{name} {gate.shown_rate_hz(now):.1f} fps shown{age}")
+            missing = [part for part in parts if part.endswith("no frames")]
+            p.camera_line.content = "cameras: " + " · ".join(shown + missing)
 
     def _record(self, now: float, tel: msg.Telemetry) -> None:
         if self.link.telemetry.count != self._telemetry_seen:
@@ -716,36 +767,56 @@ class GroundStation:
                     plot.data = data
 
     def _show_status(self, state, age, tel) -> None:
+        badge = "LINK LOST" if state is not None and link_lost(age) else None
+        label = badge or ("no vehicle state" if state is None else f"{state.mode}")
+        colour = "red" if badge else MODE_COLOUR.get(state.mode, "gray") if state else "gray"
+        if self.mode_badge.label != label:
+            self.mode_badge.label = label
+            self.mode_badge.color = colour
         if state is None:
             self.status_line.content = "no vehicle state yet"
+            self.details_line.content = ""
             return
-        parts = [f"**{state.mode}**", f"state {self.link.state.rate_hz():.0f} Hz"]
+        parts = self._status_parts(state, age, tel)
+        self.status_line.content = " · ".join(parts[:PRIMARY_PARTS])
+        self.details_line.content = " · ".join(parts[PRIMARY_PARTS:])
+
+    def _status_parts(self, state, age, tel) -> list[str]:
+        """The status bar: what an operator checks at a glance first, then link detail."""
+        flying = state.mode in (Mode.HOVER, Mode.TRACKING, Mode.HOLD, Mode.LAND)
+        holder = self.lease.holder
+        parts = [
+            f"**{state.mode}**",
+            "armed"
+            if state.mode is not Mode.DISARMED and state.mode is not Mode.ESTOP
+            else "disarmed",
+            "**LINK LOST**" if link_lost(age) else f"link {1e3 * (age or 0.0):.0f} ms",
+            "nobody has control" if holder is None else f"control: browser {holder}",
+            "EE ({:+.2f}, {:+.2f}, {:+.2f}) m".format(*state.ee_pos),
+            f"altitude {state.base_pos[2]:.2f} m",
+            f"state {self.link.state.rate_hz():.0f} Hz",
+        ]
         lat = self.link.latency
         p50, jitter = lat.percentile(50), lat.jitter_ms()
         if p50 is not None and jitter is not None:
             parts.append(f"command→ack {p50:.0f} ms (jitter {jitter:.0f} ms)")
         if isinstance(tel, msg.Telemetry):
-            parts.append(f"EE error {100 * tel.ee_error_m:.1f} cm")
-            parts.append(f"{tel.controller} solve {tel.solve_ms:.1f} ms")
+            tracking = state.mode in (Mode.TRACKING, Mode.HOLD)
+            parts.append(f"EE error {100 * tel.ee_error_m:.1f} cm" if tracking else "EE error –")
+            parts.append(f"{tel.controller} solve {tel.solve_ms:.1f} ms" if flying else "solve –")
             health = link_health(tel)
-            stream = self.stream_summary()
-            if stream is not None:
-                parts.append(stream)
-            if self.arbiter.clamped:
-                parts.append("**target clamped to the workspace box**")
             if health is not None:
                 parts.append(health)
-        rates = [
-            f"{name} {stream.rate_hz():.0f} fps"
-            for name, stream in sorted(self.link.cameras.items())
-        ]
-        if rates:
-            parts.append("cameras " + ", ".join(rates))
+        stream = self.stream_summary()
+        if stream is not None:
+            parts.append(stream)
+        if self.arbiter.clamped:
+            parts.append("**target clamped to the workspace box**")
         if self.pad_source == "host" and self.host_pad is not None:
             parts.append(f"gamepad: host ({self.host_pad.name})")
         elif self.pad_source == "browser":
             parts.append("gamepad: browser")
-        self.status_line.content = " · ".join(parts)
+        return parts
 
     def stream_summary(self) -> str | None:
         """The target stream onboard receives, as one line (None until it has run)."""
@@ -780,11 +851,10 @@ class GroundStation:
                 for p in targets:
                     self._notify(p, notice.title, notice.body, error=notice.error)
         self._status_seen = total
-        self.messages.content = "\n\n".join(self._log[-6:])
+        self.messages.content = "\n\n".join(self._log.lines(4))
 
     def _log_line(self, line: str) -> None:
-        self._log.append(f"`{time.strftime('%H:%M:%S')}` {line}")
-        del self._log[:-50]
+        self._log.add(line, time.time())
 
 
 def _add_plot(gui: viser.GuiApi, key: str) -> viser.GuiUplotHandle:
