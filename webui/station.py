@@ -749,7 +749,7 @@ class GroundStation:
             shown = []
             for name, gate in p.gates.items():
                 lat = gate.latency_p50_ms()
-                age = "" if lat is None else f", {lat:.0f} ms after capture"
+                age = "" if lat is None else f", {lat:.0f} ms capture→shown"
                 shown.append(f"{name} {gate.shown_rate_hz(now):.1f} fps shown{age}")
             missing = [part for part in parts if part.endswith("no frames")]
             p.camera_line.content = "cameras: " + " · ".join(shown + missing)
