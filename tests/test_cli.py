@@ -91,7 +91,7 @@ def test_bench_latency_prints_a_table_and_writes_json(tmp_path):
         "--commands",
         "20",
         "--camera-seconds",
-        "2",
+        "5",  # a starved browser shows 1-2 frames/s: at least two decoded frames to time
         "--json",
         str(out),
         timeout=300,
