@@ -14,16 +14,12 @@ import numpy as np
 class SendClock:
     def __init__(self, period_s: float) -> None:
         self.period_s = period_s
-        self.skipped = 0
-        """Slots missed because the sender woke more than one period late."""
 
     def next_due(self, due: float, now: float) -> float:
         """The next slot after ``due`` (skipping those already more than a period past)."""
         nxt = due + self.period_s
         if nxt < now - self.period_s:
-            missed = int((now - nxt) / self.period_s)
-            self.skipped += missed
-            nxt += missed * self.period_s
+            nxt += int((now - nxt) / self.period_s) * self.period_s
         return nxt
 
 

@@ -25,6 +25,7 @@ from flyinghand.groundstation.sendclock import stream_figures
 from flyinghand.shared import messages as msg
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.messages import Mode
+from flyinghand.webui.bench import _wait
 from flyinghand.webui.station import CAMERAS
 
 _CIRCLE = """([c, r, period]) => {
@@ -38,14 +39,6 @@ _CIRCLE = """([c, r, period]) => {
 }"""
 RADIUS_M = 0.15
 LAP_S = 20.0
-
-
-def _wait(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.05)
 
 
 @contextlib.contextmanager
