@@ -538,8 +538,7 @@ class GroundStation:
             return
         # The gizmo was drawn at the autopilot's target (30 Hz): the drag goes on from there.
         self.hand_back("gizmo")
-        state, age = self._state()
-        self.arbiter.on_state(state, not link_lost(age))  # the newest mode, not the last tick's
+        self._observe()  # the newest mode, not the last tick's
         if not self.arbiter.request(np.array(g.position), quat_to_matrix(np.array(g.wxyz))):
             self._show_gizmo()  # not TRACKING: the target follows the EE, the gizmo goes back
             now = time.monotonic()
@@ -563,6 +562,14 @@ class GroundStation:
         g = self.scene.gizmo
         g.position = tuple(pose.pos)
         g.wxyz = tuple(matrix_to_quat(pose.R))
+
+    def _observe(self) -> tuple[msg.VehicleState | None, float | None, bool]:
+        """The newest state, its age and whether the link is lost, fed to the arbiter (every
+        path that decides on a target reads the state through here)."""
+        state, age = self._state()
+        lost = link_lost(age)
+        self.arbiter.on_state(state, not lost)
+        return state, age, lost
 
     def _state(self) -> tuple[msg.VehicleState | None, float | None]:
         return self.link.state.latest, _age(self.link.state)  # type: ignore[return-value]
@@ -631,9 +638,7 @@ class GroundStation:
 
     def _send_target(self) -> int:
         """Send the arbiter's target if a browser holds control; returns its seq (-1: none)."""
-        state, age = self._state()
-        lost = link_lost(age)
-        self.arbiter.on_state(state, not lost)
+        *_, lost = self._observe()
         if self.lease.holder is None or lost:
             if self.autopilot.engaged:
                 self.hand_back("link lost" if lost else "no browser has control")
@@ -663,8 +668,7 @@ class GroundStation:
     def _tick(self, now: float, dt: float) -> None:
         if self.record is not None:
             self.record.poll()
-        state, age = self._state()
-        lost = link_lost(age)
+        state, age, lost = self._observe()
         self.banner.content = (
             f"### ⚠ LINK LOST: no vehicle state for {age:.1f} s"
             if lost and age is not None
@@ -676,7 +680,6 @@ class GroundStation:
         with self.server.atomic():
             if state is not None and not lost:
                 self.scene.show_state(state)
-            self.arbiter.on_state(state, not lost)
             tel = self.link.telemetry.latest
             if isinstance(tel, msg.Telemetry):
                 self.scene.show_horizon(tel)
