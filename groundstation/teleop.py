@@ -8,10 +8,34 @@ an unplugged pad freezes it where it is — it never drifts on the last value.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from flyinghand.shared.rotations import Array, exp_so3
+
+
+@dataclass
+class SenderClock:
+    """Stamps remote readings with when they were sent, on this machine's monotonic clock.
+
+    The smallest arrival-minus-sent offset seen is the link's fastest delivery; a reading that
+    took longer is stamped that much earlier. So a backlog of queued readings (a starved
+    browser, a congested websocket) arrives stale, not fresh: a deadman held 0.5 s ago must
+    not move the vehicle now. The offset may creep up by ``drift`` seconds per second, so two
+    clocks running at slightly different rates never make every reading look old.
+    """
+
+    drift: float = 1e-3
+    offset: float = math.inf
+    _last: float = -math.inf
+
+    def stamp(self, sent: float, arrival: float) -> float:
+        if math.isfinite(self.offset):
+            self.offset += self.drift * max(arrival - self._last, 0.0)
+        self._last = arrival
+        self.offset = min(self.offset, arrival - sent)
+        return sent + self.offset
 
 
 class HostPadError(RuntimeError):

@@ -41,6 +41,11 @@ def _check_endpoint(endpoint: str) -> str:
     return endpoint
 
 
+REAL_TIME_QUEUE_BATCHES = 8
+"""Batches the real-time priority queue holds (Zenoh allows 1-16): 40 ms of state and
+telemetry."""
+
+
 def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     if cfg.mode not in ("peer", "client"):
         raise TransportConfigError(f"mode {cfg.mode!r} must be 'peer' or 'client'")
@@ -51,6 +56,10 @@ def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     z.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     z.insert_json5("listen/endpoints", json.dumps([_check_endpoint(e) for e in cfg.listen]))
     z.insert_json5("connect/endpoints", json.dumps([_check_endpoint(e) for e in cfg.connect]))
+    # Zenoh's default is 2 batches per priority queue. State and telemetry are put express
+    # (a batch each) back to back every tick; with 2, a send thread a millisecond late on a
+    # busy machine made the next put wait, then drop (3 % of states lost on 127.0.0.1).
+    z.insert_json5("transport/link/tx/queue/size/real_time", json.dumps(REAL_TIME_QUEUE_BATCHES))
     return z
 
 

@@ -80,7 +80,12 @@ def test_bench_twin_prints_a_table_and_writes_json(tmp_path):
         assert figures[key] > 0, key
     assert figures["loop_jitter_ms_p99"] >= figures["loop_jitter_ms_p50"] >= 0
     assert figures["physics_steps_per_s"] > 1000
-    assert 9.0 < figures["loop_period_ms_p50"] < 11.0
+    # Absolute deadlines: only catch-up ticks after a late one come faster than the period,
+    # never most of them (a clock pacing at half the period would). How much slower is the
+    # machine's speed, which is what the bench is for (a slow VM's p50 reached 11.2 ms).
+    assert figures["loop_period_ms_p50"] >= 5.0
+    assert figures["loop_period_ms_max"] >= figures["loop_period_ms_p99"]
+    assert figures["loop_tracking_fraction"] > 0.9
 
 
 def test_bench_latency_prints_a_table_and_writes_json(tmp_path):

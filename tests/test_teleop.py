@@ -6,6 +6,7 @@ from flyinghand.groundstation.lease import ControlLease, LeaseError
 from flyinghand.groundstation.teleop import (
     PadMapping,
     PadState,
+    SenderClock,
     TargetJog,
     TeleopConfig,
     shape_axis,
@@ -131,3 +132,24 @@ def test_press_edge_fires_once_per_press():
     assert [e.pressed(d) for d in (False, True, True, True, False, True)] == [
         False, True, False, False, False, True,
     ]  # fmt: skip
+
+
+def test_a_backlog_of_pad_readings_arrives_stale():
+    clock = SenderClock()
+    cfg = TeleopConfig()
+    # Browser clock 1000 s ahead of ours; readings every 20 ms, delivered in 5 ms.
+    for k in range(50):
+        sent = 1000.0 + 0.02 * k
+        assert clock.stamp(sent, sent - 1000.0 + 0.005) == pytest.approx(sent - 1000.0 + 0.005)
+    # The link stalls: the next readings were sent over 0.5 s and arrive at once, after it.
+    arrival = 1.5 + 0.005
+    stamps = [clock.stamp(1000.0 + 1.0 + 0.02 * k, arrival) for k in range(25)]
+    ages = [arrival - s for s in stamps]
+    assert ages[0] == pytest.approx(0.5, abs=0.01)  # stamped when sent, not when it arrived
+    assert sum(age > cfg.stale_after for age in ages) == 15  # all but the newest 0.2 s stale
+    # Clocks drifting 100 ppm apart: after an hour the newest reading is still fresh.
+    drifting = SenderClock()
+    for k in range(3600 * 50):
+        t = 0.02 * k
+        stamp = drifting.stamp(t * (1 - 1e-4), t + 0.005)
+    assert t + 0.005 - stamp < 0.01

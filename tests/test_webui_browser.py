@@ -168,6 +168,10 @@ def test_cockpit_in_the_browser(browser, flight):
             [(x.code, x.reason) for x in list(link.statuses) if x.code != "accepted"][:8],
         )
         raise
+    # As an operator would: drag once the page's mode badge says TRACKING (the station's own
+    # link may see the mode a moment after this test's link does; a drag before that is
+    # refused with a hint and the gizmo goes back).
+    _button(page, "TRACKING").wait_for(timeout=10_000)
     start = np.array(link.state.latest.ee_pos)
     goal = start + np.array([0.25, 0.0, 0.1])
     page.evaluate(

@@ -15,6 +15,7 @@ from the vehicle, without re-encoding.
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -47,7 +48,7 @@ from flyinghand.groundstation.link import Stream, VehicleLink
 from flyinghand.groundstation.recorder import Command, EpisodeRecording
 from flyinghand.groundstation.sendclock import SendClock, stream_figures
 from flyinghand.groundstation.telemetry import PLOTS, TelemetryHistory
-from flyinghand.groundstation.teleop import PadState, PressEdge, choose_pad
+from flyinghand.groundstation.teleop import PadState, PressEdge, SenderClock, choose_pad
 from flyinghand.onboard.safety import SafetyConfig
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
@@ -96,6 +97,7 @@ _BROWSER_GLUE = """
       send("%(pad)s", JSON.stringify({
         axes: Array.from(p.axes),
         buttons: Array.from(p.buttons).map((b) => !!(b && b.pressed)),
+        t: performance.now(),  // sent at (ms): a backlog arrives stale, not fresh
       }));
     }, 20),
   };
@@ -168,6 +170,7 @@ class ClientPanel:
     gates: dict[str, FrameGate] = field(default_factory=dict)
     holds: dict[str, HoldConfirm] = field(default_factory=dict)
     pad: PadState | None = None
+    pad_clock: SenderClock = field(default_factory=SenderClock)
     pad_estop: PressEdge = field(default_factory=PressEdge)
     record: RecordControls | None = None
 
@@ -498,9 +501,12 @@ class GroundStation:
             data = json.loads(panel.pad_field.value)
             axes = tuple(float(a) for a in data["axes"])
             buttons = tuple(bool(b) for b in data["buttons"])
+            sent = float(data["t"]) / 1e3
         except (ValueError, KeyError, TypeError):
             return  # a malformed reading is no input: the target stays where it is
-        panel.pad = PadState(axes, buttons, time.monotonic())
+        if not math.isfinite(sent):
+            return
+        panel.pad = PadState(axes, buttons, panel.pad_clock.stamp(sent, time.monotonic()))
         if self.lease.is_controller(panel.client.client_id) and self._touched(panel.pad):
             self.hand_back("gamepad")  # at once, not on the UI loop's next tick
         if panel.pad_estop.pressed(self.jog.estop_pressed(panel.pad)):

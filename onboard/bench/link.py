@@ -190,12 +190,14 @@ def held_flight(
 
 @dataclass
 class Result:
-    """One scenario: what the healthy client saw, and what the faulty peers said they did."""
+    """One scenario: what the healthy client saw, and what the faulty peers said they did;
+    ``quiet``: the same loop figures over a window just before, with no faulty peer."""
 
     window: Window
     peers: dict[str, dict]
     log_growth_bytes: int
     figures: dict[str, float | int | str]
+    quiet: dict[str, float | int | str]
 
 
 def _peer(f: Flight, out_dir: Path, mode: str, *extra: str) -> tuple[subprocess.Popen, Path]:
@@ -231,15 +233,42 @@ def loop_figures(f: Flight, w: Window) -> dict[str, float | int | str]:
         "rejection_statuses_per_s": len(rejected) / (w.t1 - w.t0),
         "reason_chars_max": max((len(s.reason) for s in w.statuses), default=0),
         "onboard_alive": int(f.proc.poll() is None),
+        "window_s": w.t1 - w.t0,
     }
 
 
+QUIET_KEYS = (
+    "loop_period_ms_p50",
+    "loop_period_ms_p99",
+    "loop_period_ms_max",
+    "loop_overruns",
+    "state_rate_hz",
+    "ee_deviation_cm_max",
+)
+"""The quiet window's figures the bench prints beside each scenario's."""
+
+
+def quiet_figures(f: Flight, seconds: float) -> dict[str, float | int | str]:
+    """The loop figures with no faulty peer: what this machine gives the loop right now. The
+    loop's period and overruns depend on the machine's speed (a 2-core VM's drifts 2x within
+    minutes); a fault's cost is what it adds to these."""
+    return loop_figures(f, f.observer.record(seconds))
+
+
 def run_slow_subscriber(
-    f: Flight, out_dir: Path, *, seconds: float = 30.0, sleep_s: float = 0.2, bad_hz: float = 100.0
+    f: Flight,
+    out_dir: Path,
+    *,
+    seconds: float = 30.0,
+    sleep_s: float = 0.2,
+    bad_hz: float = 100.0,
+    quiet_s: float = 10.0,
 ) -> Result:
     """A subscriber on every onboard key sleeping ``sleep_s`` per sample and ``bad_hz`` bad
     targets from another peer, watched for ``seconds`` (the backlog takes ~18 s to fill the
-    subscriber's queue, the sockets and onboard's transmit queue on this machine)."""
+    subscriber's queue, the sockets and onboard's transmit queue on this machine), after a
+    quiet window of ``quiet_s``."""
+    quiet = quiet_figures(f, quiet_s)
     run_s = f"{seconds + 2.0}"
     slow = _peer(f, out_dir, "slow-subscriber", "--seconds", run_s, "--sleep", f"{sleep_s}")
     bad = _peer(f, out_dir, "bad-targets", "--seconds", run_s, "--hz", f"{bad_hz}")
@@ -253,14 +282,21 @@ def run_slow_subscriber(
         "bad_targets_sent": peers["bad-targets"]["sent"],
         "onboard_log_growth_kB": growth / 1e3,
     }
-    return Result(w, peers, growth, figures)
+    return Result(w, peers, growth, figures, quiet)
 
 
 def run_flood(
-    f: Flight, out_dir: Path, *, seconds: float = 3.0, count: int = 1_000_000, watch_s: float = 5.0
+    f: Flight,
+    out_dir: Path,
+    *,
+    seconds: float = 3.0,
+    count: int = 1_000_000,
+    watch_s: float = 5.0,
+    quiet_s: float = 5.0,
 ) -> Result:
     """Up to ``count`` bad payloads in ``seconds`` on both command keys; watched for ``watch_s``
-    from just after the flood starts."""
+    from just after the flood starts, after a quiet window of ``quiet_s``."""
+    quiet = quiet_figures(f, quiet_s)
     size0 = f.log_path.stat().st_size
     flood = _peer(f, out_dir, "flood", "--seconds", f"{seconds}", "--count", f"{count}")
     time.sleep(0.4)  # connected (the peer waits 0.5 s, then floods)
@@ -281,7 +317,7 @@ def run_flood(
         "rejections_suppressed": tel.rejections_suppressed,
         "statuses_dropped": tel.statuses_dropped,
     }
-    return Result(w, peers, growth, figures)
+    return Result(w, peers, growth, figures, quiet)
 
 
 def run_bench_link(args: argparse.Namespace) -> int:
@@ -296,6 +332,7 @@ def run_bench_link(args: argparse.Namespace) -> int:
             else:
                 r = run_flood(f, out_dir)
         key = name.replace("-", "_")
+        figures |= {f"{key}_quiet_{k}": r.quiet[k] for k in QUIET_KEYS}
         figures |= {f"{key}_{k}": v for k, v in r.figures.items()}
     report("link", figures, args.json)
     print(f"\nonboard logs and peer summaries in {out_dir}")

@@ -36,7 +36,7 @@ class Plant:
         self.n_rotors = params.rotors.count
         self._joint_qpos = np.array([m.jnt_qposadr[m.joint(f"j{i + 1}").id] for i in range(4)])
         self._joint_dof = np.array([m.jnt_dofadr[m.joint(f"j{i + 1}").id] for i in range(4)])
-        self._rotor_sites = [m.site(f"rotor{i}").id for i in range(self.n_rotors)]
+        self._rotor_sites = np.array([m.site(f"rotor{i}").id for i in range(self.n_rotors)])
         self._base_body = m.body("base").id
         self._jaw_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in JAWS])
         self._jaw_act = np.array([m.actuator(j).id for j in JAWS])
@@ -64,6 +64,8 @@ class Plant:
         self._tau_max = np.array(params.arm.servo_max_torque)
         self._beta = np.array(params.arm.servo_time_constant)
         self._max_step = np.array(params.arm.servo_max_speed) * self.model.opt.timestep
+        self._dt_over_beta = self.model.opt.timestep / self._beta
+        self._radius = params.rotors.prop_radius
         self._half_play = params.arm.backlash / 2
         M = np.zeros((m.nv, m.nv))
         mujoco.mj_fullM(m, self.data, M)
@@ -144,11 +146,10 @@ class Plant:
     # --- integration -----------------------------------------------------------------------
     def step(self) -> None:
         m, d = self.model, self.data
-        dt = m.opt.timestep
         # Servo: motor angle follows the command with delay beta; the link follows the motor
         # through the gear's dead zone.
         target = self.theta_cmd + self.servo_offset
-        step = (target - self.motor_angle) * (dt / self._beta)
+        step = (target - self.motor_angle) * self._dt_over_beta
         self.motor_angle += np.clip(step, -self._max_step, self._max_step)
         q = d.qpos[self._joint_qpos]
         qd = d.qvel[self._joint_dof]
@@ -157,28 +158,21 @@ class Plant:
         # Jaw servo set-point: open .. JAW_SQUEEZE past closed, so a held object is squeezed.
         g = self.gripper_cmd
         d.ctrl[self._jaw_act] = (1.0 - g) * self._half_open - g * JAW_SQUEEZE
-        # External forces: wind on the base, ground-effect thrust gain per rotor.
-        d.qfrc_applied[:] = 0
-        d.xfrc_applied[self._base_body, :3] = self.wind_force
-        d.xfrc_applied[self._base_body, 3:] = 0
-        radius = self.params.rotors.prop_radius
-        for i, site in enumerate(self._rotor_sites):
-            thrust = d.act[i]
-            if thrust <= 0:
-                continue
-            height = max(d.site_xpos[site][2], radius / 2)  # floor at z = 0
-            gain = 1.0 / (1.0 - (radius / (4.0 * height)) ** 2) - 1.0
-            if gain > 1e-4:
-                axis = d.site_xmat[site].reshape(3, 3)[:, 2]
-                mujoco.mj_applyFT(
-                    m,
-                    d,
-                    gain * thrust * axis,
-                    np.zeros(3),
-                    d.site_xpos[site],
-                    self._base_body,
-                    d.qfrc_applied,
-                )
+        # External forces on the base, at its centre of mass: wind, and the ground effect's
+        # extra thrust per rotor (applied at the rotor, so it also makes a moment). All six
+        # rotors at once: a Python loop over them cost 4x MuJoCo's own step.
+        thrust = d.act[: self.n_rotors]
+        at = d.site_xpos[self._rotor_sites]
+        height = np.maximum(at[:, 2], self._radius / 2)  # floor at z = 0
+        gain = 1.0 / (1.0 - (self._radius / (4.0 * height)) ** 2) - 1.0
+        extra = np.where((thrust > 0) & (gain > 1e-4), gain * thrust, 0.0)
+        force = extra[:, None] * d.site_xmat[self._rotor_sites][:, 2::3]  # rotor z axes
+        com = d.xipos[self._base_body]
+        d.xfrc_applied[self._base_body, :3] = self.wind_force + force.sum(axis=0)
+        r = at - com
+        d.xfrc_applied[self._base_body, 3] = r[:, 1] @ force[:, 2] - r[:, 2] @ force[:, 1]
+        d.xfrc_applied[self._base_body, 4] = r[:, 2] @ force[:, 0] - r[:, 0] @ force[:, 2]
+        d.xfrc_applied[self._base_body, 5] = r[:, 0] @ force[:, 1] - r[:, 1] @ force[:, 0]
         mujoco.mj_step(m, d)
 
     def crashed(self) -> bool:
