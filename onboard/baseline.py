@@ -15,7 +15,7 @@ from flyinghand.onboard.controller import Controller, ControlOutput, Reference
 from flyinghand.onboard.estimator import StateEstimate
 from flyinghand.onboard.ik import solve_ik
 from flyinghand.shared.kinematics import arm_fk
-from flyinghand.shared.rotations import Array, rot_z, rotation_error, yaw_of
+from flyinghand.shared.rotations import Array, cross3, rot_z, rotation_error, yaw_of
 from flyinghand.shared.vehicle import GRAVITY, VehicleParams
 
 
@@ -96,7 +96,7 @@ class BaselineController(Controller):
             g.integral_limit_ang,
         )
         alpha = np.array(g.kp_rate) * e_w + self._i_rate
-        torque_B = self.J @ alpha + np.cross(w, self.J @ w)
+        torque_B = self.J @ alpha + cross3(w, self.J @ w)
         # Arm: IK from the measured base pose to the EE target.
         T_WB = np.eye(4)
         T_WB[:3, :3], T_WB[:3, 3] = R, estimate.base_pos

@@ -19,7 +19,7 @@ import numpy as np
 from flyinghand.onboard.controller import Controller, ControlOutput, Reference
 from flyinghand.onboard.estimator import StateEstimate
 from flyinghand.shared.kinematics import arm_mass_moment
-from flyinghand.shared.rotations import Array
+from flyinghand.shared.rotations import Array, cross3
 from flyinghand.shared.vehicle import GRAVITY, VehicleParams
 
 
@@ -135,8 +135,8 @@ class L1Adaptation:
         a = (R @ wrench_B[:3] + s.force_W) / self.m - np.array([0.0, 0.0, GRAVITY])
         s.v_hat = s.v_hat + dt * (a + c.a_v * (s.v_hat - est.base_lin_vel))
         w = est.base_ang_vel
-        tau_arm = np.cross(arm_mass_moment(self.params.arm, est.theta), g_B)
-        alpha = self.J_inv @ (wrench_B[3:] + tau_arm + s.torque_B - np.cross(w, self.J @ w))
+        tau_arm = cross3(arm_mass_moment(self.params.arm, est.theta), g_B)
+        alpha = self.J_inv @ (wrench_B[3:] + tau_arm + s.torque_B - cross3(w, self.J @ w))
         s.w_hat = s.w_hat + dt * (alpha + c.a_w * (s.w_hat - w))
         th_dot = (theta_cmd + s.d_theta - s.theta_hat) / self.beta
         s.theta_hat = s.theta_hat + dt * (th_dot + c.a_theta * (s.theta_hat - est.theta))

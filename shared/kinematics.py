@@ -6,27 +6,42 @@ fixed tool rotation (see ``tool_rotation``).
 
 from __future__ import annotations
 
+import math
 from functools import cache
 
 import numpy as np
-from flyinghand.shared.rotations import Array, rot_x, rot_z
+from flyinghand.shared.rotations import Array
 from flyinghand.shared.vehicle import ArmParams
 
 
 def dh_transform(theta: float, d: float, a: float, alpha: float) -> Array:
     """T_i^{i-1} = Rz(theta) Tz(d) Tx(a) Rx(alpha), standard DH."""
+    # Written out: the flight loop needs the chain twice a tick (MPC hover wrench, L1), and
+    # composing it from rotation matrices cost 0.25 ms each time.
+    ct, st = math.cos(theta), math.sin(theta)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    return np.array(
+        [
+            [ct, -st * ca, st * sa, a * ct],
+            [st, ct * ca, -ct * sa, a * st],
+            [0.0, sa, ca, d],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+
+
+@cache
+def _base_to_arm(arm: ArmParams) -> Array:
     T = np.eye(4)
-    T[:3, :3] = rot_z(theta) @ rot_x(alpha)
-    T[:3, 3] = [a * np.cos(theta), a * np.sin(theta), d]
+    T[:3, :3] = np.array(arm.R_BD)
+    T[:3, 3] = arm.p_D
+    T.flags.writeable = False  # shared by every caller
     return T
 
 
 def base_to_arm(arm: ArmParams) -> Array:
     """T_D^B: the fixed arm mount."""
-    T = np.eye(4)
-    T[:3, :3] = np.array(arm.R_BD)
-    T[:3, 3] = arm.p_D
-    return T
+    return _base_to_arm(arm).copy()
 
 
 def dh_chain(arm: ArmParams, theta: Array) -> list[Array]:
@@ -52,7 +67,7 @@ def tool_rotation(arm: ArmParams) -> Array:
 
 def arm_fk(arm: ArmParams, theta: Array) -> Array:
     """T_E^B: EE pose in the body frame for joint angles theta (4,)."""
-    T = base_to_arm(arm) @ dh_chain(arm, theta)[-1]
+    T = _base_to_arm(arm) @ dh_chain(arm, theta)[-1]
     T[:3, :3] = T[:3, :3] @ _tool_rotation(arm)
     return T
 
@@ -67,7 +82,7 @@ def ee_pose_world(arm: ArmParams, base_pos: Array, base_R: Array, theta: Array) 
 
 def arm_jacobian(arm: ArmParams, theta: Array) -> Array:
     """Geometric Jacobian (6, 4) of the EE in the body frame: rows [linear; angular]."""
-    T_BD = base_to_arm(arm)
+    T_BD = _base_to_arm(arm)
     frames = [T_BD @ F for F in dh_chain(arm, theta)]
     p_E = frames[-1][:3, 3]
     J = np.zeros((6, arm.n_joints))
@@ -85,6 +100,6 @@ def arm_mass_moment(arm: ArmParams, theta: Array) -> Array:
     the MJCF (a capsule from one joint to the next). Gravity on the arm then exerts
     cross(moment, R^T g_W) about the base origin.
     """
-    T_BD = base_to_arm(arm)
-    origins = [(T_BD @ F)[:3, 3] for F in dh_chain(arm, theta)]
-    return sum(m * 0.5 * (origins[i] + origins[i + 1]) for i, m in enumerate(arm.link_mass))
+    T_BD = _base_to_arm(arm)
+    origins = (T_BD @ np.array(dh_chain(arm, theta)))[:, :3, 3]  # (5, 3)
+    return np.asarray(arm.link_mass) @ (0.5 * (origins[:-1] + origins[1:]))

@@ -8,6 +8,14 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 
 
+def cross3(a: Array, b: Array) -> Array:
+    """cross(a, b) for two 3-vectors. np.cross's generality costs ~30 us a call, 20x this: the
+    flight loop calls it three times a tick."""
+    a0, a1, a2 = np.asarray(a, dtype=float).tolist()
+    b0, b1, b2 = np.asarray(b, dtype=float).tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def skew(v: Array) -> Array:
     """[v]x: the matrix with skew(v) @ u == cross(v, u)."""
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])

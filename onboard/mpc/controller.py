@@ -15,7 +15,7 @@ from flyinghand.onboard.mpc.model import NU, NX
 from flyinghand.onboard.mpc.ocp import N_WALLS, NR, P
 from flyinghand.onboard.mpc.solver import RTISolver
 from flyinghand.shared.kinematics import arm_mass_moment
-from flyinghand.shared.rotations import matrix_to_quat
+from flyinghand.shared.rotations import cross3, matrix_to_quat
 from flyinghand.shared.vehicle import GRAVITY, VehicleParams
 
 
@@ -65,7 +65,7 @@ class MPCController(Controller):
         current joint angles: u^r = [tau_hover, theta_hat]."""
         g_B = est.base_R.T @ np.array([0.0, 0.0, -GRAVITY])
         force = -self.params.total_mass * g_B
-        torque = -np.cross(arm_mass_moment(self.params.arm, est.theta), g_B)
+        torque = -cross3(arm_mass_moment(self.params.arm, est.theta), g_B)
         return np.concatenate([force, torque, est.theta])
 
     def reset(self, estimate: StateEstimate) -> None:
