@@ -110,20 +110,34 @@ class TargetArbiter:
             return moved
 
     def hand_back(self, last: Pose | None) -> None:
-        """The autopilot handed back: the operator's target continues from its last one."""
+        """The autopilot handed back: the operator's target continues from the last target
+        sent — this arbiter's own shaped output, which the jog already follows. ``last`` (the
+        autopilot's own last target) only anchors it when nothing was shaped yet: the
+        autopilot's limiter may be a step ahead of what went out (it is stepped between
+        sends), and continuing from it jumped the target by up to 2.5 cm."""
         if last is None:
-            return
+            return  # the autopilot was not engaged: nothing was handed back
         with self._lock:
-            self.jog.reset(last.pos, last.R)
-            self.jog.gripper = last.gripper
-            if self._shaper is not None:
-                self._shaper.out = _copy(last)
+            pose = self._shaper.out if self._shaper is not None else last
+            self.jog.reset(pose.pos.copy(), pose.R.copy())
+            self.jog.gripper = float(pose.gripper)
 
     # --- output ----------------------------------------------------------------------------
     @property
     def streaming(self) -> bool:
         """Whether a target is to be streamed now."""
         return self._link_ok and self._shaper is not None and self._mode in STREAM_MODES
+
+    @property
+    def link_ok(self) -> bool:
+        """Whether the newest state given was fresh."""
+        return self._link_ok
+
+    @property
+    def following(self) -> bool:
+        """Whether the target follows the vehicle's EE (anchored, and not TRACKING): only
+        then does anything but the operator move the requested pose."""
+        return self._shaper is not None and self._mode is not Mode.TRACKING
 
     @property
     def ready(self) -> bool:

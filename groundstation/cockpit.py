@@ -8,8 +8,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+from flyinghand.onboard.safety import AIRBORNE_M, SafetyConfig, check_transition
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
+
+MODE_BUTTONS = ("arm", "track", "hold", "land", "disarm", "reset")
+"""The mode requests the panel has a button for (e-stop has its own, always enabled)."""
 
 
 class HoldConfirm:
@@ -74,6 +78,49 @@ def arm_readiness(
     if state.mode != Mode.DISARMED:
         return f"already armed ({state.mode})"
     return None
+
+
+def possible_requests(
+    state: msg.VehicleState | None,
+    state_age_s: float | None,
+    *,
+    is_controller: bool,
+    safety: SafetyConfig,
+    gear_height: float,
+) -> frozenset[str]:
+    """The mode buttons that would be accepted now, by onboard's own transition rules: a
+    button that cannot work is shown disabled (Arm while flying, anything but E-STOP for a
+    watch-only browser or with the link lost), and so is one that would change nothing
+    (Track while tracking). Track assumes a fresh target: outside TRACKING the ground streams
+    the EE's pose in every mode Track is possible from."""
+    if not is_controller or state is None or link_lost(state_age_s):
+        return frozenset()
+    height = float(state.base_pos[2]) - safety.ground_z - gear_height
+    airborne = height > AIRBORNE_M
+    possible = set()
+    for request in MODE_BUTTONS:
+        nxt, _ = check_transition(
+            state.mode, request, airborne=airborne, height=height, has_fresh_target=True
+        )
+        if nxt is not None and nxt is not state.mode:
+            possible.add(request)
+    return frozenset(possible)
+
+
+BATTERY_LOW = 0.25
+"""Remaining charge below which the status bar says LOW (land soon)."""
+
+
+def battery_text(tel: msg.Telemetry | None) -> str:
+    """The battery as the status bar shows it: voltage and charge, "–" where not measured."""
+    if tel is None or tel.battery_v < 0:
+        return "battery –"
+    text = f"battery {tel.battery_v:.1f} V"
+    if tel.battery_charge >= 0:
+        text += f" {100 * tel.battery_charge:.0f} %"
+        if tel.battery_charge < BATTERY_LOW:
+            text = f"**{text} LOW: land**"
+    return text
 
 
 def operator_message(status: msg.Status) -> str:

@@ -33,9 +33,12 @@ from flyinghand.shared.transport import TransportConfig, open_session
 RELAY_RT_PRIORITY = 10
 """SCHED_FIFO priority (where permitted): above a browser and the renderers, below an onboard
 loop sharing the machine (20) and its publishers (19)."""
-KEEPALIVE_S = 1.0
+KEEPALIVE_S = 2.0
 """Longest a silent station's last target is repeated (onboard's failsafe holds after 0.3 s
-without one; this bounds how long a hung station can keep a target alive)."""
+without one; this bounds how long a hung station can keep a target alive; a station that
+exits stops the stream at once). At 1 s, a second browser opening the page on a 2-core
+machine stalled the station long enough for onboard to HOLD (the relay went quiet, then no
+command of any kind for 0.31 s)."""
 REPEAT_AFTER = 1.2
 """Send periods of silence from the station before its last target is put again (its sends
 jitter by a few ms; a repeat is only for a stall)."""

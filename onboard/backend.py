@@ -6,6 +6,7 @@ this interface may know which one it runs on.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
@@ -35,6 +36,10 @@ class Measurement:
     """(4,) joint angles from the encoders (rad)."""
     gripper: float
     """Gripper position: 0 open, 1 closed."""
+    battery_v: float = math.nan
+    """Flight battery terminal voltage (V); NaN where the backend does not measure it."""
+    battery_charge: float = math.nan
+    """Its remaining charge, 0..1; NaN where unknown."""
 
 
 @dataclass(frozen=True)

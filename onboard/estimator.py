@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,10 @@ class StateEstimate:
     """(3,) p_E in W, by FK."""
     ee_R: Array
     """(3, 3) R_E^W, by FK."""
+    battery_v: float = math.nan
+    """Flight battery voltage (V), as measured; NaN: not measured."""
+    battery_charge: float = math.nan
+    """Remaining charge 0..1; NaN: unknown."""
 
 
 class EstimateError(ValueError):
@@ -54,4 +59,6 @@ def estimate_state(params: VehicleParams, m: Measurement) -> StateEstimate:
         gripper=m.gripper,
         ee_pos=T[:3, 3].copy(),
         ee_R=T[:3, :3].copy(),
+        battery_v=float(m.battery_v),
+        battery_charge=float(m.battery_charge),
     )

@@ -120,6 +120,11 @@ def check_target(target: EETarget, previous: Array | None, cfg: SafetyConfig) ->
     return ACCEPT
 
 
+AIRBORNE_M = 0.08
+"""Above its landed height by more than this, the vehicle counts as airborne: it will not arm,
+disarm or reset the e-stop there."""
+
+
 def check_transition(
     mode: Mode, request: ModeRequest, *, airborne: bool, height: float, has_fresh_target: bool
 ) -> tuple[Mode | None, Verdict]:

@@ -29,7 +29,13 @@ from flyinghand.onboard.estimator import StateEstimate, estimate_state
 from flyinghand.onboard.inbox import MODE_CAPACITY, TARGET_CAPACITY, Inbox, RejectionLimiter
 from flyinghand.onboard.outbox import Outbox
 from flyinghand.onboard.reference import Goal, ReferenceShaper
-from flyinghand.onboard.safety import FLYING, SafetyConfig, check_target, check_transition
+from flyinghand.onboard.safety import (
+    AIRBORNE_M,
+    FLYING,
+    SafetyConfig,
+    check_target,
+    check_transition,
+)
 from flyinghand.shared import messages as msg
 from flyinghand.shared.keys import DELIVERY, Keys
 from flyinghand.shared.kinematics import arm_fk
@@ -321,7 +327,7 @@ class OnboardService:
         nxt, verdict = check_transition(
             self.mode,
             cmd.request,
-            airborne=height > 0.08,
+            airborne=height > AIRBORNE_M,
             height=height,
             has_fresh_target=now - self._target_time <= self.safety.target_timeout_s,
         )
@@ -352,7 +358,7 @@ class OnboardService:
                 self._active.reset(est)
             # Start from where the EE is, with theta_ref where the arm is.
             self.shaper.reset(Reference(est.ee_pos.copy(), est.ee_R.copy(), est.theta.copy()))
-            airborne = self._height_above_landed(est) > 0.08
+            airborne = self._height_above_landed(est) > AIRBORNE_M
             base_z = est.base_pos[2] if airborne else self.safety.takeoff_base_height
             self._hover_base = (
                 np.array([est.base_pos[0], est.base_pos[1], base_z]),
@@ -392,8 +398,9 @@ class OnboardService:
                 self._status(
                     statuses,
                     StatusCode.TARGET_STALE,
-                    f"no EE target for {age:.2f} s (timeout {s.target_timeout_s} s): "
-                    "holding the last safe pose",
+                    f"no EE target for {age:.2f} s (timeout {s.target_timeout_s} s; last "
+                    f"command of any kind {now - self._link_time:.2f} s ago): holding the "
+                    "last safe pose",
                 )
         if self.mode is Mode.LAND:
             landed = (
@@ -543,6 +550,8 @@ class OnboardService:
             rejections_suppressed=self.limiter.suppressed,
             statuses_dropped=self.outbox.dropped,
             messages_superseded=self.outbox.superseded,
+            battery_v=_finite_or(est.battery_v),
+            battery_charge=_finite_or(est.battery_charge),
         )
         self.outbox.offer("telemetry", msg.encode(tel))
         for img in images:

@@ -133,6 +133,10 @@ class Telemetry(_Message, frozen=True, kw_only=True):
     messages_superseded: int = 0
     """State, telemetry and camera messages replaced by a newer one before the publisher sent
     them (newest wins)."""
+    battery_v: float = -1.0
+    """Flight battery terminal voltage (V); -1: not measured."""
+    battery_charge: float = -1.0
+    """Its remaining charge, 0..1; -1: unknown."""
 
 
 class CameraFrame(_Message, frozen=True, kw_only=True):

@@ -195,6 +195,21 @@ def test_autopilot_targets_win_and_the_hand_back_continues_from_them():
     assert onboard.rejected == []
 
 
+def test_the_hand_back_continues_from_the_last_target_sent_not_the_autopilots_own():
+    arb, onboard = TargetArbiter(LIMITS), Onboard()
+    arb.on_state(state(Mode.TRACKING), link_ok=True)
+    t, _ = stream(arb, onboard, 0.0, 3)
+    goal = Pose(HOVER + np.array([0.4, 0.0, 0.0]), np.eye(3), 0.0)
+    t, flown = stream(arb, onboard, t, 5, autopilot=goal)
+    sent = flown[-1].pose
+    # The autopilot's own limiter was stepped once more after the last send: a step ahead.
+    ahead = Pose(sent.pos + np.array([0.025, 0.0, 0.0]), sent.R, sent.gripper)
+    arb.hand_back(ahead)
+    t, after = stream(arb, onboard, t, 5)
+    assert all(np.allclose(s.pose.pos, sent.pos) for s in after), [s.pose.pos for s in after]
+    assert onboard.rejected == []
+
+
 def test_autopilot_targets_are_not_sent_outside_tracking():
     arb = TargetArbiter(LIMITS)
     arb.on_state(state(Mode.HOLD), link_ok=True)

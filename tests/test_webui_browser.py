@@ -279,17 +279,12 @@ def test_cockpit_in_the_browser(browser, flight):
     watcher = browser.new_context(viewport={"width": 640, "height": 480}).new_page()
     watcher.goto(station.url.split("?")[0])
     watcher.get_by_text("watch-only (e-stop works)").wait_for(timeout=30_000)
-    watcher_panel = station.panels[max(station.panels)]
 
-    def refused() -> bool:
-        # A click sent while the page is still syncing can be lost on this loaded machine:
-        # click again until the refusal shows (server side, then in the page below).
-        if "needs control" not in watcher_panel.notice.content:
-            _button(watcher, "Hold").evaluate("el => el.click()")
-        return "needs control" in watcher_panel.notice.content
-
-    wait_for(refused, 20, "the watch-only refusal", interval=1.0)
-    watcher.get_by_text("needs control").first.wait_for(timeout=15_000)
+    # Its mode buttons are disabled (the station would refuse them: no control), E-STOP is not.
+    for label in ("Track target", "Hold", "Land (hold 1 s)", "Arm + take off (hold 1 s)"):
+        wait_for(lambda lb=label: _button(watcher, lb).is_disabled(), 20, f"{label} disabled")
+    assert _button(watcher, "E-STOP (Esc)").is_enabled()
+    _button(watcher, "Hold").evaluate("el => el.click()")  # a click on it does nothing
     time.sleep(0.5)
     # The refused request never reached the vehicle (a HOLD entered on its own after a late
     # target is the onboard failsafe, not this browser).

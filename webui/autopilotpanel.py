@@ -91,7 +91,20 @@ class AutopilotPanel:
                 e.client_id, "disengage", lambda cid: disengage(f"Disengage from browser {cid}")
             )
         )
-        self.preview.on_update(lambda _: setattr(autopilot, "preview", self.preview.value))
+        # The policy path and the preview are every browser's (viser's shared panel): a
+        # watch-only browser's edit is put back, so the controller loads what it typed.
+        self._accepted = {"path": self.path.value, "preview": self.preview.value}
+        self.path.on_update(lambda e: self._shared_edit(e.client_id, "path", self.path))
+        self.preview.on_update(lambda e: self._shared_edit(e.client_id, "preview", self.preview))
+
+    def _shared_edit(self, client_id: int | None, name: str, handle) -> None:
+        if client_id is not None and not self.lease.is_controller(client_id):
+            handle.value = self._accepted[name]
+            self.notify(client_id, "Autopilot", f"watch-only: the {name} is not yours to change")
+            return
+        self._accepted[name] = handle.value
+        if name == "preview":
+            self.autopilot.preview = bool(handle.value)
 
     def _guarded(self, client_id: int | None, what: str, act: Callable[[int], None]) -> None:
         if client_id is None:

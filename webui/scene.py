@@ -13,6 +13,8 @@ from flyinghand.shared.rotors import rotor_frames
 from flyinghand.shared.vehicle import VehicleParams
 from flyinghand.shared.world import WORLD_OBJECTS
 
+GIZMO_SCALE = 0.3
+"""Length of the target gizmo's arrows (m)."""
 TRAIL = 300
 """Points kept in the target and achieved EE trails (10 s at 30 Hz)."""
 
@@ -114,7 +116,7 @@ class VehicleScene:
             "/trail/horizon", _segments(np.zeros((2, 3))), colors=(120, 255, 120), thickness=0.01
         )
         self.gizmo = scene.add_transform_controls(
-            "/target", scale=0.3, position=(0.0, 0.0, 1.3), line_width=2.0
+            "/target", scale=GIZMO_SCALE, position=(0.0, 0.0, 1.3), line_width=2.0
         )
         self._targets: deque[Array] = deque(maxlen=TRAIL)
         self._achieved: deque[Array] = deque(maxlen=TRAIL)

@@ -33,12 +33,13 @@ from flyinghand.groundstation.autopilot.handover import (
     pad_touched,
 )
 from flyinghand.groundstation.cockpit import (
-    HoldConfirm,
     OperatorLog,
     arm_readiness,
+    battery_text,
     link_health,
     link_lost,
     operator_message,
+    possible_requests,
     status_notice,
 )
 from flyinghand.groundstation.framegate import FrameGate, parse_shown
@@ -48,11 +49,17 @@ from flyinghand.groundstation.link import Stream, VehicleLink
 from flyinghand.groundstation.recorder import Command, EpisodeRecording
 from flyinghand.groundstation.sendclock import SendClock, stream_figures
 from flyinghand.groundstation.telemetry import PLOTS, TelemetryHistory
-from flyinghand.groundstation.teleop import PadState, PressEdge, SenderClock, choose_pad
+from flyinghand.groundstation.teleop import (
+    PadMapping,
+    PadState,
+    PressEdge,
+    SenderClock,
+    choose_pad,
+)
 from flyinghand.onboard.safety import SafetyConfig
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
-from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix
+from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix, rot_z, yaw_of
 from flyinghand.shared.vehicle import VehicleParams
 from flyinghand.webui.autopilotpanel import AutopilotPanel
 from flyinghand.webui.frametag import FrameTagError, tag_jpeg
@@ -71,7 +78,26 @@ MODE_COLOUR = {
     Mode.DISARMED: "gray",
 }
 """The mode badge's colour: red stop, amber attention, green tracking."""
-PRIMARY_PARTS = 6
+PRIMARY_PARTS = 7
+HOLD = ("arm", "land", "disarm", "reset")
+"""Mode requests whose button must be held (HOLD_S) to send: the ones that start or stop
+the rotors or bring the vehicle down."""
+HOLD_S = 1.0
+NOTICE_S = 10.0
+"""A notice under the buttons is cleared after this long (the popup goes after 5 s)."""
+KEYBOARD_JOG = {
+    "ArrowUp": (PadMapping().x, -1.0),
+    "ArrowDown": (PadMapping().x, 1.0),
+    "ArrowLeft": (PadMapping().y, -1.0),
+    "ArrowRight": (PadMapping().y, 1.0),
+    "PageUp": (PadMapping().z, -1.0),
+    "PageDown": (PadMapping().z, 1.0),
+    "q": (PadMapping().yaw, -1.0),
+    "e": (PadMapping().yaw, 1.0),
+}
+"""The keyboard jog, as a pad's stick axes (the pad's signs: pushing up is -1): arrows move
+the target forward/back/left/right, PageUp/PageDown up/down, Q/E yaw it, while Shift (the
+deadman, like the right bumper) is held. At full deflection, the pad's top speed."""
 """Status parts in the bar at the top (mode, armed, link, control, EE, altitude); the rest
 (rates, latency, errors, link health) go under the controls."""
 PLOT_HZ = 4.0
@@ -88,17 +114,28 @@ _BROWSER_GLUE = """
   const token = new URLSearchParams(window.location.search).get("token");
   if (token) send("%(token)s", token);
   if (window.__fhGlue) { clearInterval(window.__fhGlue.pad); }
+  // The keyboard jog: held keys make a virtual pad reading (same mapping, same deadman).
+  const JOG = %(jog_keys)s;  // key -> [axis, value]
+  const held = window.__fhHeld || (window.__fhHeld = new Set());
+  let keyboardPad = false;
   window.__fhGlue = {
     pad: setInterval(() => {
       if (document.hidden) return;  // a hidden tab sends nothing: the target freezes
       const pads = navigator.getGamepads ? Array.from(navigator.getGamepads()) : [];
       const p = pads.find((g) => g && g.connected);
-      if (!p) return;
-      send("%(pad)s", JSON.stringify({
-        axes: Array.from(p.axes),
-        buttons: Array.from(p.buttons).map((b) => !!(b && b.pressed)),
-        t: performance.now(),  // sent at (ms): a backlog arrives stale, not fresh
-      }));
+      let axes, buttons;
+      if (p) {
+        axes = Array.from(p.axes);
+        buttons = Array.from(p.buttons).map((b) => !!(b && b.pressed));
+      } else if (held.size || keyboardPad) {
+        axes = [0, 0, 0, 0];
+        buttons = new Array(17).fill(false);
+        for (const k of held) if (JOG[k]) axes[JOG[k][0]] += JOG[k][1];
+        buttons[%(deadman)d] = held.has("Shift");
+        keyboardPad = held.size > 0;  // one reading after the last key is let go
+      } else return;
+      // t: sent at (ms): a backlog arrives stale, not fresh.
+      send("%(pad)s", JSON.stringify({axes, buttons, t: performance.now()}));
     }, 20),
   };
   window.__fhGlue.frames = %(frames)s;  // camera -> its report field
@@ -134,13 +171,59 @@ _BROWSER_GLUE = """
       });
     }, true);
   }
+  // Hold-to-confirm, timed in the page: pointer down on a hold button starts a 1 s fill on
+  // it; reaching the end sends one "held", letting go early one "miss" with how long it was
+  // held. (Timed in the station from a stream of hold events, a software-rendering page
+  // delivered them 0.5 s apart and no hold confirmed.)
+  window.__fhGlue.holdButtons = %(hold_buttons)s;  // label -> mode request
+  window.__fhGlue.held = "%(held)s";
+  if (!window.__fhHolds) {
+    window.__fhHolds = true;
+    const css = document.createElement("style");
+    const fill = (px) => `box-shadow: inset ${px}px 0 0 0 rgba(255,255,255,.55);`;
+    css.textContent = `@keyframes fhHold { from { ${fill(0)} } to { ${fill(400)} } }` +
+      " button.fh-holding { animation: fhHold %(hold_s)ss linear forwards; }";
+    document.head.appendChild(css);
+    let hold = null;
+    const report = (what) => send(window.__fhGlue.held, `${what}@${performance.now()}`);
+    const end = () => {
+      if (!hold) return;
+      const h = hold;
+      hold = null;
+      clearTimeout(h.timer);
+      h.button.classList.remove("fh-holding");
+      const s = (performance.now() - h.t0) / 1000;
+      if (h.fired) return;
+      if (s >= %(hold_s)s) report(`held:${h.request}`);  // the timer was late: it counts
+      else report(`miss:${h.request}:${s.toFixed(1)}`);
+    };
+    document.addEventListener("pointerdown", (e) => {
+      const b = e.target && e.target.closest && e.target.closest("button");
+      const request = b && window.__fhGlue.holdButtons[b.textContent.trim()];
+      if (!request || b.disabled) return;
+      end();
+      hold = {button: b, request, t0: performance.now(), fired: false};
+      b.classList.add("fh-holding");
+      const h = hold;
+      h.timer = setTimeout(() => { h.fired = true; report(`held:${request}`); }, %(hold_ms)d);
+    }, true);
+    for (const ev of ["pointerup", "pointercancel"]) document.addEventListener(ev, end, true);
+  }
   window.__fhGlue.keys = %(keys)s;  // key -> button
   window.__fhGlue.anyKey = "%(any_key)s";
   if (!window.__fhKeys) {
     window.__fhKeys = true;
+    const jogKey = (e) => (e.key.length === 1 ? e.key.toLowerCase() : e.key);
+    window.addEventListener("keyup", (e) => window.__fhHeld.delete(jogKey(e)));
+    window.addEventListener("blur", () => window.__fhHeld.clear());  // keys let go elsewhere
     window.addEventListener("keydown", (e) => {
       const target = e.target && e.target.tagName;
       if (e.key !== "Escape" && (target === "INPUT" || target === "TEXTAREA")) return;
+      const k = jogKey(e);
+      if (k === "Shift" || JOG[k]) {
+        window.__fhHeld.add(k);
+        if (k !== "Shift") e.preventDefault();  // arrows and page keys must not scroll
+      }
       const uuid = window.__fhGlue.keys[e.key.length === 1 ? e.key.toLowerCase() : e.key];
       // Any other key is operator input too (it hands the vehicle back from the autopilot);
       // stamped, as the field fires only on a change.
@@ -150,6 +233,22 @@ _BROWSER_GLUE = """
   }
 })();
 """
+
+
+@dataclass(frozen=True)
+class InitialCamera:
+    position: tuple[float, float, float]
+    look_at: tuple[float, float, float]
+    up: tuple[float, float, float]
+    fov: float
+    """Vertical field of view (rad): viser's default, three.js's 75 deg."""
+
+
+INITIAL_CAMERA = InitialCamera(
+    (-2.2, -2.0, 2.2), (0.5, 0.4, 0.9), (0.0, 0.0, 1.0), math.radians(75)
+)
+"""A new browser's 3D view: behind and above the vehicle's start, looking towards the task
+table (the wall is on the far side)."""
 
 
 @dataclass
@@ -168,11 +267,17 @@ class ClientPanel:
     frames_fields: dict[str, viser.GuiInputHandle]
     """One per camera: two reports to one field in the same instant would merge into one."""
     gates: dict[str, FrameGate] = field(default_factory=dict)
-    holds: dict[str, HoldConfirm] = field(default_factory=dict)
     pad: PadState | None = None
     pad_clock: SenderClock = field(default_factory=SenderClock)
     pad_estop: PressEdge = field(default_factory=PressEdge)
     record: RecordControls | None = None
+    buttons: dict[str, viser.GuiButtonHandle] = field(default_factory=dict)
+    """Mode request -> its button, enabled only while onboard would accept it."""
+    take: viser.GuiButtonHandle | None = None
+    """"Take control": shown to the browsers that do not have it."""
+    numeric: dict[str, viser.GuiNumberHandle] = field(default_factory=dict)
+    """x, y, z (m) and yaw (deg) of a typed target."""
+    notice_at: float = 0.0
 
 
 class GroundStation:
@@ -212,11 +317,9 @@ class GroundStation:
         """Whether the target being sent now is the autopilot's (set before each send)."""
         self.server = viser.ViserServer(host=host, port=port, label="flyinghand ground station")
         self.host, self.port = host, self.server.get_port()
-        # Behind and above the vehicle's start, looking towards the task table (the wall is on
-        # the far side).
-        self.server.initial_camera.position = (-2.2, -2.0, 2.2)
-        self.server.initial_camera.look_at = (0.5, 0.4, 0.9)
-        self.server.initial_camera.up = (0.0, 0.0, 1.0)
+        cam = self.server.initial_camera
+        cam.position, cam.look_at = INITIAL_CAMERA.position, INITIAL_CAMERA.look_at
+        cam.up, cam.fov = INITIAL_CAMERA.up, INITIAL_CAMERA.fov
         self.scene = VehicleScene(
             self.server.scene, params, (safety.workspace_lo, safety.workspace_hi)
         )
@@ -355,17 +458,32 @@ class GroundStation:
             # Texts whose length varies go under the buttons: they never move a button.
             readiness = g.add_markdown("")
             notice = g.add_markdown("")
+        # Precise moves: type the target, Go (shaped and clamped like a drag).
+        with g.add_folder(
+            "Go to a target", order=self.status_line.order + 0.7, expand_by_default=False
+        ):
+            numeric = {a: g.add_number(f"{a} (m)", 0.0, step=0.01) for a in ("x", "y", "z")}
+            numeric["yaw"] = g.add_number("yaw (deg)", 0.0, step=1.0)
+            fill = g.add_button("Fill in the current target")
+            go = g.add_button("Go")
+            g.add_markdown(
+                "Keyboard: hold **Shift** (deadman) with the arrows (forward, back, left, "
+                "right), PageUp/PageDown (up, down), Q/E (yaw)."
+            )
         record = None
         if self.record is not None:
             record = self.record.add(g, client.client_id, lambda t, b: self._notify(panel, t, b))
         pad_field = g.add_text("gamepad", initial_value="", visible=False)
         key_field = g.add_text("key pressed", initial_value="", visible=False)
+        held_field = g.add_text("hold confirmed", initial_value="", visible=False)
         panel = ClientPanel(
             client, role, readiness, token, pad_field, estop, notice,
             images, camera_line, frames_fields,
             gates={name: FrameGate() for name in CAMERAS},
-            record=record,
+            record=record, buttons=buttons, take=take, numeric=numeric,
         )  # fmt: skip
+        fill.on_click(lambda _: self._fill_numeric(panel))
+        go.on_click(lambda _: self._go_numeric(panel))
         with self._lock:
             self.panels[client.client_id] = panel
 
@@ -374,9 +492,7 @@ class GroundStation:
         estop.on_click(lambda _: self._estop(f"e-stop from browser {client.client_id}"))
         for request in ("track", "hold"):
             buttons[request].on_click(lambda _, r=request: self._command(panel, r))
-        for request in ("arm", "land", "disarm", "reset"):
-            panel.holds[request] = HoldConfirm(hold_s=1.0, hz=10.0)
-            buttons[request].on_hold(lambda _, r=request: self._held(panel, r), callback_hz=10.0)
+        held_field.on_update(lambda _: self._on_held(panel, held_field.value))
         pad_field.on_update(lambda _: self._on_pad(panel))
         key_field.on_update(lambda _: self._on_key(panel, key_field.value))
         for name, f in frames_fields.items():
@@ -387,6 +503,12 @@ class GroundStation:
             "any_key": key_field._impl.uuid,
             "estop": estop._impl.uuid,
             "frames": json.dumps({n: f._impl.uuid for n, f in frames_fields.items()}),
+            "jog_keys": json.dumps(KEYBOARD_JOG),
+            "hold_buttons": json.dumps({b.label: r for r, b in buttons.items() if r in HOLD}),
+            "held": held_field._impl.uuid,
+            "hold_s": f"{HOLD_S:g}",
+            "hold_ms": round(HOLD_S * 1e3),
+            "deadman": PadMapping().deadman,
             "keys": json.dumps(
                 {"Escape": estop._impl.uuid}
                 | (
@@ -405,6 +527,7 @@ class GroundStation:
 
     def _notify(self, panel: ClientPanel, title: str, body: str, *, error: bool = True) -> None:
         panel.notice.content = f"**{title}**: {body}"
+        panel.notice_at = time.monotonic()
         panel.client.add_notification(
             title, body, auto_close_seconds=5.0, color="red" if error else "blue"
         )
@@ -441,6 +564,37 @@ class GroundStation:
             return
         self.link.send_mode(request)
 
+    def _fill_numeric(self, panel: ClientPanel) -> None:
+        pose = self.arbiter.requested()
+        if pose is None:
+            return
+        for axis, v in zip("xyz", pose.pos, strict=True):
+            panel.numeric[axis].value = round(float(v), 3)
+        panel.numeric["yaw"].value = round(math.degrees(yaw_of(pose.R)), 1)
+
+    def _go_numeric(self, panel: ClientPanel) -> None:
+        """The typed target, checked when it is submitted: control, finite numbers, TRACKING."""
+        try:
+            self.lease.require_controller(panel.client.client_id, "a typed target")
+        except LeaseError as e:
+            self._notify(panel, "Refused", str(e))
+            return
+        values = {k: float(h.value) for k, h in panel.numeric.items()}
+        bad = [k for k, v in values.items() if not math.isfinite(v)]
+        if bad:
+            self._notify(panel, "Target", f"not a number: {', '.join(bad)}")
+            return
+        self.hand_back("typed target")
+        self._observe()
+        pos = np.array([values["x"], values["y"], values["z"]])
+        if not self.arbiter.request(pos, rot_z(math.radians(values["yaw"]))):
+            self._notify(panel, "Target", "press Track target first", error=False)
+            return
+        self._show_gizmo()
+        if self.arbiter.clamped:
+            self._notify(panel, "Target", "clamped to the workspace box", error=False)
+        self._send_target()
+
     def start_tracking(self, ack_timeout_s: float = 0.5) -> None:
         """Anchor the target at the vehicle's EE (no jump) and ask onboard to track it.
 
@@ -472,9 +626,19 @@ class GroundStation:
         self._log_line(what)
         self._notify(panel, "Vehicle", what, error=False)
 
-    def _held(self, panel: ClientPanel, request: msg.ModeRequest) -> None:
-        if panel.holds[request].feed(time.monotonic()):
-            self._command(panel, request)
+    def _on_held(self, panel: ClientPanel, report: str) -> None:
+        """The page's hold report: "held:<request>@t" or "miss:<request>:<seconds>@t"."""
+        what, _, _stamp = report.partition("@")
+        kind, _, rest = what.partition(":")
+        request, _, seconds = rest.partition(":")
+        if request not in HOLD:
+            return  # not one of ours: no command
+        if kind == "held":
+            self._command(panel, request)  # type: ignore[arg-type]
+        elif kind == "miss":
+            self._notify(
+                panel, request.capitalize(), f"hold the button for 1 s (released after {seconds} s)"
+            )
 
     def _estop(self, why: str) -> None:
         """Anyone may stop the vehicle: no lease check, sent at once."""
@@ -659,7 +823,12 @@ class GroundStation:
         with self._send_lock:  # one sender at a time (the gizmo sends at once, from its callback)
             outgoing = self.arbiter.next(now, autopilot=out)
             if outgoing is None:
-                self.link.stop_targets()
+                # A mode with nothing to stream: stop now. But not on a stale view of the state
+                # (another thread may have just seen it late): perhaps only this process was
+                # starved, and the relay's keep-alive decides. Stopping the relay on that view
+                # left onboard without a target for 0.3 s during drags: a HOLD.
+                if self.arbiter.link_ok:
+                    self.link.stop_targets()
                 return -1
             # Decided here, not read from ``autopilot.engaged`` later: a hand-back on another
             # thread between the autopilot's step and the send would mislabel this target.
@@ -703,8 +872,10 @@ class GroundStation:
             self.hand_back(f"gamepad ({self.pad_source})")
         self._autopilot_events()  # the autopilot's own hand-backs (mode change, policy error)
         moved = panel is not None and self.arbiter.step_jog(pad, now, dt)
-        # The gizmo shows the requested target: the autopilot's, the EE's outside TRACKING.
-        if moved or self.autopilot.engaged or self.arbiter.streaming or not self.arbiter.ready:
+        # The gizmo shows the requested target: the autopilot's, the EE's outside TRACKING,
+        # the jog's. Never otherwise: while the operator drags it, a write from this thread
+        # between viser storing a drag update and the gizmo callback reading it lost the drop.
+        if moved or self.autopilot.engaged or self.arbiter.following or not self.arbiter.ready:
             self._show_gizmo()
         sent = self.arbiter.current()
         if holder is not None and sent is not None and not lost:
@@ -713,20 +884,30 @@ class GroundStation:
         self.autopilot_panel.show()
         self._show_messages()
         for p in list(self.panels.values()):
-            for request, hold in p.holds.items():
-                held = hold.missed(now)
-                if held is not None:
-                    self._notify(
-                        p,
-                        request.capitalize(),
-                        f"hold the button for 1 s (released after {held:.1f} s)",
-                    )
+            if p.notice.content and now - p.notice_at > NOTICE_S:
+                p.notice.content = ""  # said; the messages list keeps what onboard reported
             ctrl = self.lease.is_controller(p.client.client_id)
             p.role.content = "**you have control**" if ctrl else "watch-only (e-stop works)"
+            self._show_buttons(p, state, age, ctrl)
             why = arm_readiness(state, age, ctrl)
             p.readiness.content = "ready to arm" if why is None else f"not ready: {why}"
             if self.record is not None and p.record is not None:
                 self.record.show(p.record)
+
+    def _show_buttons(self, p: ClientPanel, state, age, ctrl: bool) -> None:
+        possible = possible_requests(
+            state,
+            age,
+            is_controller=ctrl,
+            safety=self.safety,
+            gear_height=self.params.base.gear_height,
+        )
+        for request, button in p.buttons.items():
+            disabled = request not in possible
+            if button.disabled != disabled:  # a change only: each one is a websocket message
+                button.disabled = disabled
+        if p.take is not None and p.take.visible == ctrl:
+            p.take.visible = not ctrl
 
     def _show_cameras(self, now: float) -> None:
         parts = []
@@ -803,6 +984,7 @@ class GroundStation:
             "nobody has control" if holder is None else f"control: browser {holder}",
             "EE ({:+.2f}, {:+.2f}, {:+.2f}) m".format(*state.ee_pos),
             f"altitude {state.base_pos[2]:.2f} m",
+            battery_text(tel if isinstance(tel, msg.Telemetry) else None),
             f"state {self.link.state.rate_hz():.0f} Hz",
         ]
         lat = self.link.latency

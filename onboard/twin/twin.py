@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from flyinghand.onboard.backend import Actuation, Backend, BackendError, CameraImage, Measurement
 from flyinghand.onboard.clock import Clock
+from flyinghand.onboard.twin.battery import Battery, BatteryConfig
 from flyinghand.onboard.twin.cameras import CameraRig
 from flyinghand.onboard.twin.disturbances import (
     DEFAULT_SEED,
@@ -47,6 +48,7 @@ class TwinConfig:
     task, the vehicle starts at the task's start pose (``start`` must be "hover")."""
     task_seed: int = 0
     """Seed of the task's initial conditions."""
+    battery: BatteryConfig = BatteryConfig()
     camera_niceness: int = 0
     """Niceness of the renderer process (realtime): > 0 lets a full machine take frames from
     the simulated cameras rather than time from the rest."""
@@ -89,6 +91,8 @@ class TwinBackend(Backend):
         self._mocap: deque[tuple[float, Array, Array]] = deque(maxlen=256)
         self._next_camera = 0.0
         self._t_offset = 0.0
+        self.battery = Battery(config.battery, self.plant_params.rotors.prop_radius)
+        self._battery_t = 0.0
 
     # --- Backend ---------------------------------------------------------------------------
     def connect(self) -> None:
@@ -118,6 +122,7 @@ class TwinBackend(Backend):
                 niceness=self.config.camera_niceness,
             )
         self._t_offset = self.clock.now() - self.plant.time
+        self._battery_t = self.plant.time
         self._record_mocap()
 
     def _require(self) -> Plant:
@@ -165,6 +170,9 @@ class TwinBackend(Backend):
         if cfg.mocap_rot_noise_rad:
             R = quat_to_matrix(quat) @ exp_so3(rng.normal(0, cfg.mocap_rot_noise_rad, 3))
             quat = matrix_to_quat(R)
+        # The pack drained by the rotors' actual thrust since the last reading.
+        self.battery.drain(plant.data.act[: plant.n_rotors], plant.time - self._battery_t)
+        self._battery_t = plant.time
         theta = plant.theta
         if cfg.encoder_quantisation:
             step = 2 * np.pi / self.nominal.arm.encoder_counts_per_rev
@@ -177,6 +185,8 @@ class TwinBackend(Backend):
             base_ang_vel=plant.base_ang_vel + rng.normal(0, cfg.gyro_noise_rps, 3),
             theta=theta,
             gripper=plant.gripper,
+            battery_v=self.battery.voltage,
+            battery_charge=self.battery.charge,
         )
 
     def write(self, actuation: Actuation) -> None:
