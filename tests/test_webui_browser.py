@@ -107,6 +107,24 @@ def _mode(link) -> Mode:
     return link.state.latest.mode
 
 
+def _pad_stopped(station, link, what: str, seconds: float = 0.5) -> None:
+    """The pad (driving the target up, +z, or not at all) does not move the target. While
+    TRACKING the target stands still; if onboard held by itself meanwhile (a failsafe), the
+    target follows the EE by design, so only the pad's direction is checked then (a pad still
+    driving adds >= 50 mm in 0.5 s)."""
+    held = station.jog.pos.copy()
+    modes = set()
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        modes.add(_mode(link))
+        time.sleep(0.02)
+    now = station.jog.pos.copy()
+    if modes == {Mode.TRACKING}:
+        assert np.allclose(now, held), f"{what}: {held} -> {now}"
+    else:
+        assert now[2] - held[2] < 0.005, f"{what}: {held} -> {now} (modes {modes})"
+
+
 def _button(page, label: str):
     return page.get_by_role("button", name=label, exact=True)
 
@@ -193,15 +211,12 @@ def test_cockpit_in_the_browser(browser, flight):
     # The fake gamepad moves the target only while the deadman (button 5) is held.
     before = station.jog.pos.copy()
     page.evaluate("window.__pad.axes[3] = -1.0")  # right stick up: EE up
-    time.sleep(0.5)
-    assert np.allclose(station.jog.pos, before), "moved without the deadman"
+    _pad_stopped(station, link, "moved without the deadman")
     page.evaluate("window.__pad.buttons[5] = true")
     wait_for(lambda: station.jog.pos[2] > before[2] + 0.05, 15, "the pad to raise the target")
     page.evaluate("window.__pad.buttons[5] = false")
     time.sleep(0.3)
-    held = station.jog.pos.copy()
-    time.sleep(0.5)
-    assert np.allclose(station.jog.pos, held), "kept drifting after the deadman was released"
+    _pad_stopped(station, link, "kept drifting after the deadman was released")
     # Recording from the panel, the hotkeys and the pad: start, keep; start, discard.
     rec = station.recording
     _button(page, "Start (R)").click()
@@ -229,9 +244,7 @@ def test_cockpit_in_the_browser(browser, flight):
         "Object.defineProperty(document, 'hidden', {configurable: true, get: () => true})"
     )
     time.sleep(0.4)
-    held = station.jog.pos.copy()
-    time.sleep(0.5)
-    assert np.allclose(station.jog.pos, held), "kept drifting while the tab was hidden"
+    _pad_stopped(station, link, "kept drifting while the tab was hidden")
     page.evaluate("delete document.hidden; window.__pad.buttons[5] = false")
     page.evaluate("window.__pad.axes[3] = 0.0")
 
@@ -243,16 +256,13 @@ def test_cockpit_in_the_browser(browser, flight):
     page.get_by_text("gamepad: host (Virtual Controller)").first.wait_for(timeout=10_000)
     sdl2.SDL_JoystickSetVirtualAxis(js, 3, -32768)  # right stick up
     before = station.jog.pos.copy()
-    time.sleep(0.5)
-    assert np.allclose(station.jog.pos, before), "host pad moved without the deadman"
+    _pad_stopped(station, link, "host pad moved without the deadman")
     sdl2.SDL_JoystickSetVirtualButton(js, 10, 1)  # SDL right shoulder = standard button 5
     wait_for(lambda: station.jog.pos[2] > before[2] + 0.03, 15, "the host pad to raise it")
     sdl2.SDL_JoystickClose(js)
     sdl2.SDL_JoystickDetachVirtual(index)  # pulled out with the deadman held
     time.sleep(0.3)
-    held = station.jog.pos.copy()
-    time.sleep(0.5)
-    assert np.allclose(station.jog.pos, held), "kept drifting after the host pad was pulled"
+    _pad_stopped(station, link, "kept drifting after the host pad was pulled")
 
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "ui_main.png"))
