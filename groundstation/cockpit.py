@@ -1,4 +1,4 @@
-"""Operator-side logic the web UI shows and obeys: hold-to-confirm, readiness, the link banner.
+"""Operator-side logic the web UI shows and obeys: possible requests, readiness, the link banner.
 
 Plain classes, no UI: the viser layer (``flyinghand.webui``) only wires them to widgets.
 """
@@ -14,47 +14,6 @@ from flyinghand.shared.messages import Mode
 
 MODE_BUTTONS = ("arm", "track", "hold", "land", "disarm", "reset")
 """The mode requests the panel has a button for (e-stop has its own, always enabled)."""
-
-
-class HoldConfirm:
-    """Fires once when a button has been held for ``hold_s`` without a gap.
-
-    Fed by the browser's hold events (viser sends them at ``hz`` while the pointer is down):
-    a gap of more than ``gap_s`` means the button was released, and the count starts again.
-    The gap allows for a busy browser or link delivering the events unevenly: asked for at
-    10 Hz, a software-rendering Chromium at 1280x720 on a loaded 2-core machine sent them
-    0.3-0.5 s apart, and with a 0.4 s gap no hold confirmed. The price is that a release and
-    a new press within it count as one hold. ``missed`` reports a hold let go too soon.
-    """
-
-    def __init__(self, hold_s: float = 1.0, hz: float = 10.0, gap_s: float = 0.6) -> None:
-        self.hold_s = hold_s
-        self.gap_s = max(gap_s, 2.0 / hz)
-        self._start: float | None = None
-        self._last = -1e9
-        self._fired = False
-
-    def feed(self, now: float) -> bool:
-        if now - self._last > self.gap_s:
-            self._start, self._fired = now, False
-        self._last = now
-        assert self._start is not None
-        if not self._fired and now - self._start >= self.hold_s:
-            self._fired = True
-            return True
-        return False
-
-    def missed(self, now: float) -> float | None:
-        """Once per hold released before it fired: how long it was held (s); else None."""
-        if self._start is None or self._fired or now - self._last <= self.gap_s:
-            return None
-        held, self._start = self._last - self._start, None
-        return held
-
-    def progress(self, now: float) -> float:
-        if self._start is None or now - self._last > self.gap_s:
-            return 0.0
-        return min(1.0, (now - self._start) / self.hold_s)
 
 
 LINK_LOST_S = 0.5

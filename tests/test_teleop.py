@@ -82,24 +82,6 @@ def test_lease_needs_the_token_and_an_explicit_take_over():
     assert lease.holder is None
 
 
-def test_hold_to_confirm_fires_once_after_a_continuous_hold():
-    from flyinghand.groundstation.cockpit import HoldConfirm
-
-    h = HoldConfirm(hold_s=1.0, hz=10.0)
-    fired = [h.feed(t / 10) for t in range(0, 15)]  # 1.4 s of events at 10 Hz
-    assert fired.count(True) == 1 and fired.index(True) == 10
-    assert h.missed(1.5) is None  # (fired: not a missed hold)
-    # Released (a 1 s gap), then a short press: nothing, and once released, said so.
-    assert not any(h.feed(2.4 + t / 10) for t in range(5))
-    assert h.missed(2.9) is None  # still within the gap: perhaps still held
-    assert h.missed(3.5) == pytest.approx(0.4)
-    assert h.missed(3.6) is None  # once
-    # Events delivered unevenly (a 0.3 s hiccup) still add up to one hold.
-    h = HoldConfirm(hold_s=1.0, hz=10.0)
-    times = [0.0, 0.1, 0.2, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
-    assert [h.feed(t) for t in times].index(True) == len(times) - 1
-
-
 def test_readiness_names_why_the_vehicle_will_not_arm(vehicle_state):
     from flyinghand.groundstation.cockpit import arm_readiness
     from flyinghand.shared.messages import Mode
