@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 
 import numpy as np
 import pytest
@@ -39,6 +40,17 @@ def vehicle_state():
         return msg.VehicleState(**(rest | fields))
 
     return make
+
+
+def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
+    """``predicate()``'s first truthy value within ``timeout`` s, else an error naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 @pytest.fixture

@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from flyinghand.groundstation.recorder import EpisodeRecording
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import log_so3, quat_to_matrix
@@ -46,16 +47,6 @@ navigator.getGamepads = () => [{
   buttons: window.__pad.buttons.map((p) => ({pressed: p, touched: p, value: p ? 1 : 0})),
 }];
 """
-
-
-def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -27,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from flyinghand.shared.messages import Mode
 from flyinghand.webui.browser import CHROMIUM, launch_chromium
 
@@ -45,22 +45,6 @@ pytestmark = [
     # a gate. Remove this mark once it passes 5 runs in a row.
     pytest.mark.xfail(reason="target-stale HOLDs while dragging (issue 12)", strict=False),
 ]
-
-
-def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Sim:
@@ -230,11 +214,11 @@ def _shot(page, name: str) -> None:
 
 
 @pytest.fixture
-def sim():
+def sim(free_port):
     from flyinghand.webui.app import free_loopback_endpoint
 
     endpoint = free_loopback_endpoint()
-    s = Sim(_free_port(), endpoint)
+    s = Sim(free_port, endpoint)
     watcher = None
     try:
         wait_for(lambda: s.url or s.proc.poll() is not None, 120, "the URL to open")

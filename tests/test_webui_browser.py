@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from flyinghand.groundstation.dataset.check import check_dataset, dataset_info
 from flyinghand.groundstation.hostpad import HostGamepad, sdl2
 from flyinghand.groundstation.recorder import EpisodeRecording
@@ -32,16 +33,6 @@ navigator.getGamepads = () => [{
   buttons: window.__pad.buttons.map((p) => ({pressed: p, touched: p, value: p ? 1 : 0})),
 }];
 """
-
-
-def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")

@@ -566,8 +566,6 @@ class GroundStation:
 
     def _fill_numeric(self, panel: ClientPanel) -> None:
         pose = self.arbiter.requested()
-        if pose is None:
-            return
         for axis, v in zip("xyz", pose.pos, strict=True):
             panel.numeric[axis].value = round(float(v), 3)
         panel.numeric["yaw"].value = round(math.degrees(yaw_of(pose.R)), 1)

@@ -56,7 +56,7 @@ class Battery:
         """Draw the rotors' power (and the idle load) for ``dt`` seconds."""
         thrust = np.clip(np.asarray(rotor_thrusts, dtype=float), 0.0, None)
         power = self._k * float(np.sum(thrust**1.5))
-        v = max(self.open_circuit_v() - self.current_a * self.config.internal_ohm, 1.0)
+        v = max(self.voltage, 1.0)  # at the last current: the sag this draw starts from
         self.current_a = self.config.idle_a + power / v
         used = self.current_a * max(dt, 0.0) / 3600.0 / self.config.capacity_ah
         self.charge = max(self.charge - used, 0.0)
