@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 from flyinghand.groundstation.autopilot.handover import HandoverConfig, Pose, RateLimiter
@@ -53,6 +54,15 @@ class Outgoing:
 
     pose: Pose
     from_autopilot: bool
+
+
+class Idle(Enum):
+    """Why ``next`` has nothing to send, decided under the same lock as the decision itself (a
+    caller that re-read the link afterwards could see a state that arrived in between, and
+    stop a stream it should have left to the relay's keep-alive: a target-stale HOLD)."""
+
+    STOP = "a fresh state says there is nothing to stream: the stream stops"
+    UNSURE = "no fresh state: perhaps only this process was late; the relay's keep-alive decides"
 
 
 class TargetArbiter:
@@ -153,13 +163,13 @@ class TargetArbiter:
         with self._lock:
             return None if self._shaper is None else _copy(self._shaper.out)
 
-    def next(self, now: float, autopilot: Pose | None = None) -> Outgoing | None:
-        """The target to send now (None: send nothing). ``autopilot`` is the engaged
+    def next(self, now: float, autopilot: Pose | None = None) -> Outgoing | Idle:
+        """The target to send now, or why there is none. ``autopilot`` is the engaged
         autopilot's target, which then wins over the operator's."""
         with self._lock:
             if not self.streaming:
                 self._last_send = None
-                return None
+                return Idle.STOP if self._link_ok else Idle.UNSURE
             assert self._shaper is not None
             if self._mode is not Mode.TRACKING:
                 autopilot = None  # onboard does not track: the EE-following target goes out

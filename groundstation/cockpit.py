@@ -39,6 +39,23 @@ def arm_readiness(
     return None
 
 
+def readiness_line(
+    state: msg.VehicleState | None, state_age_s: float | None, is_controller: bool
+) -> str:
+    """The panel's arming line: why the vehicle will not arm, and nothing while it flies (then
+    "not ready: already armed" only pushed the controls down)."""
+    why = arm_readiness(state, state_age_s, is_controller)
+    if why is None:
+        return "ready to arm"
+    flying = (
+        is_controller
+        and state is not None
+        and not link_lost(state_age_s)
+        and state.mode not in (Mode.DISARMED, Mode.ESTOP)
+    )
+    return "" if flying else f"not ready: {why}"
+
+
 def possible_requests(
     state: msg.VehicleState | None,
     state_age_s: float | None,

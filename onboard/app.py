@@ -15,6 +15,7 @@ from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.realtime import (
+    ZENOH_THREADS,
     freeze_startup_heap,
     promote_threads,
     take_realtime_priority,
@@ -172,11 +173,13 @@ def run_onboard(args: argparse.Namespace) -> int:
         )
         freeze_startup_heap()
         if args.clock == "realtime" and args.rt_priority > 0:
-            # Zenoh's receive threads fill the inbox's rings: at normal priority, beside a
-            # software-rendering browser and the twin's renderers on a 2-core machine, they
-            # were late enough that onboard saw no target for 0.3 s while the ground put one
-            # every 40 ms (a HOLD every ~20 s). Only those: its send threads stay normal.
-            promote_threads("rx-", max(1, args.rt_priority - 2), "zenoh receive thread")
+            # All of Zenoh's threads, not only its receive threads: a socket's readiness is
+            # dispatched by the reactor of the runtime that accepted it (the acceptor's
+            # thread, "acc-0"), and only then are the receive threads woken. At normal
+            # priority, beside a software-rendering browser and the twin's renderers on a
+            # 2-core machine, that thread waited up to 0.45 s for a CPU while the ground's
+            # targets sat in the socket (read from /proc/net/tcp): a target-stale HOLD.
+            promote_threads(ZENOH_THREADS, max(1, args.rt_priority - 2), "zenoh thread")
             take_realtime_priority(args.rt_priority, "control loop")
         service.run(duration=args.duration)
     except KeyboardInterrupt:

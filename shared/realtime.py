@@ -36,12 +36,17 @@ def freeze_startup_heap() -> None:
     gc.freeze()
 
 
-def promote_threads(prefix: str, priority: int, what: str, period_s: float = 0.5) -> None:
-    """Run every thread of this process whose name starts with ``prefix`` — now, and each one
-    started later — under SCHED_FIFO at ``priority``, from a watcher thread that looks every
-    ``period_s``. For threads a library starts on its own schedule (Zenoh starts its receive
-    threads when the first peer connects), so that only those, not all the library's threads,
-    run real-time."""
+ZENOH_THREADS = ("acc-", "app-", "net-", "rx-", "tx-")
+"""Name prefixes of Zenoh's runtime threads (acceptor, application, network, receive, send)."""
+
+
+def promote_threads(
+    prefixes: tuple[str, ...], priority: int, what: str, period_s: float = 0.5
+) -> None:
+    """Run every thread of this process whose name starts with one of ``prefixes`` — now, and
+    each one started later — under SCHED_FIFO at ``priority``, from a watcher thread that looks
+    every ``period_s``. For threads a library starts on its own schedule (Zenoh starts some of
+    its threads when the first peer connects)."""
     done: set[int] = set()
 
     def scan() -> None:
@@ -54,7 +59,7 @@ def promote_threads(prefix: str, priority: int, what: str, period_s: float = 0.5
                     name = f.read().strip()
             except OSError:
                 continue  # the thread ended meanwhile
-            if not name.startswith(prefix):
+            if not name.startswith(prefixes):
                 continue
             done.add(t)
             try:
@@ -69,4 +74,4 @@ def promote_threads(prefix: str, priority: int, what: str, period_s: float = 0.5
             scan()
             time.sleep(period_s)
 
-    threading.Thread(target=watch, name=f"promote-{prefix}", daemon=True).start()
+    threading.Thread(target=watch, name=f"promote-{prefixes[0]}", daemon=True).start()

@@ -5,7 +5,13 @@ import itertools
 
 import numpy as np
 import pytest
-from flyinghand.groundstation.arbiter import STREAM_MODES, TargetArbiter, TargetLimits
+from flyinghand.groundstation.arbiter import (
+    STREAM_MODES,
+    Idle,
+    Outgoing,
+    TargetArbiter,
+    TargetLimits,
+)
 from flyinghand.groundstation.autopilot.handover import Pose
 from flyinghand.groundstation.cockpit import status_notice
 from flyinghand.groundstation.teleop import PadState
@@ -69,7 +75,7 @@ def stream(arb: TargetArbiter, onboard: Onboard, t: float, n: int, **kw) -> tupl
     for _ in range(n):
         t += PERIOD
         out = arb.next(t, **kw)
-        if out is not None:
+        if isinstance(out, Outgoing):
             onboard.receive(out.pose)
             sent.append(out)
     return t, sent
@@ -108,19 +114,25 @@ def test_the_target_follows_the_ee_in_every_mode_but_tracking():
 def test_no_stream_while_tracking_is_impossible(mode):
     arb = TargetArbiter(LIMITS)
     arb.on_state(state(mode), link_ok=True)
-    assert arb.next(1.0) is None
+    assert arb.next(1.0) is Idle.STOP  # a fresh state says so: the stream stops
     assert mode not in STREAM_MODES
 
 
 def test_no_stream_without_a_link():
     arb = TargetArbiter(LIMITS)
-    assert arb.next(0.0) is None  # no state yet: nothing to anchor to
+    assert arb.next(0.0) is Idle.UNSURE  # no state yet: nothing to anchor to
     arb.on_state(state(Mode.TRACKING), link_ok=True)
-    assert arb.next(0.1) is not None
+    assert isinstance(arb.next(0.1), Outgoing)
+    # No fresh state: never a stop (perhaps only the station was late; the relay's keep-alive
+    # decides), whatever mode the last state had.
     arb.on_state(None, link_ok=False)
-    assert arb.next(0.2) is None
+    assert arb.next(0.2) is Idle.UNSURE
     arb.on_state(state(Mode.TRACKING), link_ok=False)  # a state, but the link's age says lost
-    assert arb.next(0.3) is None
+    assert arb.next(0.3) is Idle.UNSURE
+    arb.on_state(state(Mode.LAND), link_ok=False)
+    assert arb.next(0.4) is Idle.UNSURE
+    arb.on_state(state(Mode.LAND), link_ok=True)
+    assert arb.next(0.5) is Idle.STOP
 
 
 def test_a_drag_faster_than_the_limits_is_slowed_not_rejected():

@@ -94,3 +94,17 @@ def test_the_battery_as_the_status_bar_shows_it():
         "**battery 21.9 V 20 % LOW: land**"
     )
     assert battery_text(_telemetry(battery_v=24.0)) == "battery 24.0 V"  # charge unknown
+
+
+def test_the_arming_line_says_why_not_and_nothing_while_flying():
+    from flyinghand.groundstation.cockpit import readiness_line
+
+    M = msg.Mode
+    assert readiness_line(_state(M.DISARMED, 0.0), 0.05, True) == "ready to arm"
+    assert readiness_line(_state(M.ESTOP, 0.0), 0.05, True).startswith("not ready: e-stop")
+    for mode in (M.HOVER, M.TRACKING, M.HOLD, M.LAND):
+        assert readiness_line(_state(mode, 1.0), 0.05, True) == "", mode
+    # Not for a watcher, nor on a lost link: those still say why.
+    assert readiness_line(_state(M.HOVER, 1.0), 0.05, False).startswith("not ready: watch-only")
+    assert readiness_line(_state(M.HOVER, 1.0), 2.0, True).startswith("not ready: no state")
+    assert readiness_line(None, None, True).startswith("not ready: no state")

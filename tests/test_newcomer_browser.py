@@ -114,8 +114,10 @@ class Watcher:
         return self.link.state.latest
 
     def mode(self) -> Mode | None:
-        s = self.state
-        return None if s is None else s.mode
+        """The newest mode in the log ``modes_since`` reads (not the link's newest state, which
+        the log records up to 10 ms later: a wait on that and then a time taken from it saw the
+        state before as newer)."""
+        return self.modes[-1][1] if self.modes else None
 
     def modes_since(self, t: float) -> set[Mode]:
         seen = {m for ts, m in self.modes if ts >= t}
@@ -185,7 +187,7 @@ class View:
         )
 
 
-def _drag_arrow(page, view: View, origin: np.ndarray, scale: float) -> np.ndarray:
+def _drag_arrow(page, view: View, origin: np.ndarray, scale: float, steps: int = 60) -> np.ndarray:
     """Drag the gizmo's arrow outwards along the world axis that shows longest on screen, by
     DRAG_M, slowly (3 s), as a person would; returns the axis. (The gizmo has one arrow per
     axis, on its + side.)"""
@@ -200,7 +202,6 @@ def _drag_arrow(page, view: View, origin: np.ndarray, scale: float) -> np.ndarra
     _, a, (gx, gy), (ex, ey) = best
     page.mouse.move(gx, gy)
     page.mouse.down()
-    steps = 60
     for k in range(1, steps + 1):
         page.mouse.move(gx + (ex - gx) * k / steps, gy + (ey - gy) * k / steps)
         time.sleep(3.0 / steps)
@@ -304,7 +305,9 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
     for label in ("Track target", "Hold", "Land (hold 1 s)", "Arm + take off (hold 1 s)"):
         button = watcher_page.get_by_role("button", name=label, exact=True)
         wait_for(button.is_disabled, 10, f"{label} disabled without the token")
-    _drag_arrow(watcher_page, View(watcher_page), target, GIZMO_SCALE)
+    # Its view has no gizmo (only the controller's has): the same drag only turns its camera.
+    # Few mouse moves: each re-renders two pages in software, 1-6 s a move on a 2-core VM.
+    _drag_arrow(watcher_page, View(watcher_page), target, GIZMO_SCALE, steps=6)
     time.sleep(1.0)
     assert np.linalg.norm(np.array(w.state.ee_target_pos) - target) < 0.02, "watcher moved it"
     assert w.mode() is Mode.TRACKING

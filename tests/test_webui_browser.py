@@ -16,6 +16,7 @@ from flyinghand.groundstation.hostpad import HostGamepad, sdl2
 from flyinghand.groundstation.recorder import EpisodeRecording
 from flyinghand.shared.messages import Mode
 from flyinghand.webui.browser import CHROMIUM, launch_chromium
+from flyinghand.webui.gizmo import owner_scope
 
 ONBOARD_OPTS = ("--start", "hover", "--camera-rate", "10", "--controller", "baseline")
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
@@ -183,10 +184,10 @@ def test_cockpit_in_the_browser(browser, flight):
     _button(page, "TRACKING").wait_for(timeout=10_000)
     start = np.array(link.state.latest.ee_pos)
     goal = start + np.array([0.25, 0.0, 0.1])
-    page.evaluate(
-        """([p]) => window.__viserMutable.sendMessage({type: "TransformControlsUpdateMessage",
-             name: "/target", wxyz: [1, 0, 0, 0], position: p, owner: ""})""",
-        [goal.tolist()],
+    page.evaluate(  # the gizmo is in this page's own scope (it holds control)
+        """([p, o]) => window.__viserMutable.sendMessage({type: "TransformControlsUpdateMessage",
+             name: "/target", wxyz: [1, 0, 0, 0], position: p, owner: o})""",
+        [goal.tolist(), owner_scope(station.lease.holder)],
     )
     wait_for(
         lambda: np.linalg.norm(np.array(link.state.latest.ee_target_pos) - goal) < 0.02,

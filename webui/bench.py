@@ -33,11 +33,12 @@ import msgspec
 import numpy as np
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.messages import Mode
+from flyinghand.webui.gizmo import owner_scope
 from flyinghand.webui.station import CAMERAS
 
-_SEND = """([p]) => { const t = performance.timeOrigin + performance.now();
+_SEND = """([p, owner]) => { const t = performance.timeOrigin + performance.now();
   window.__viserMutable.sendMessage({type: "TransformControlsUpdateMessage",
-    name: "/target", wxyz: [1, 0, 0, 0], position: p, owner: ""});
+    name: "/target", wxyz: [1, 0, 0, 0], position: p, owner: owner});
   return t; }"""
 
 
@@ -167,8 +168,11 @@ def _browser_run(args, link, station) -> dict[str, float]:
                 page.evaluate(_HIDE_3D)
             _track(link, station)
             figures = _camera_figures(page, link, args.camera_seconds)
+            owner = owner_scope(station.lease.holder)  # the gizmo is in this page's scope
             figures.update(
-                _gizmo_latency(link, station, lambda p: page.evaluate(_SEND, [p]), args.commands)
+                _gizmo_latency(
+                    link, station, lambda p: page.evaluate(_SEND, [p, owner]), args.commands
+                )
             )
         finally:
             browser.close()
@@ -201,6 +205,7 @@ def _ws_run(args, link, station) -> dict[str, float]:
         _wait(lambda: set(station.panels) - before, 10, "the websocket client's panel")
         (client_id,) = set(station.panels) - before
         station.lease.acquire(client_id, station.lease.token, take_over=True)
+        station.gizmo.attach(client_id)
         _track(link, station)
 
         def send(p: list[float]) -> float:
@@ -212,7 +217,7 @@ def _ws_run(args, link, station) -> dict[str, float]:
                         "name": "/target",
                         "wxyz": [1.0, 0.0, 0.0, 0.0],
                         "position": p,
-                        "owner": "",
+                        "owner": owner_scope(client_id),
                     }
                 )
             )

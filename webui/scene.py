@@ -115,9 +115,6 @@ class VehicleScene:
         self.horizon = scene.add_line_segments(
             "/trail/horizon", _segments(np.zeros((2, 3))), colors=(120, 255, 120), thickness=0.01
         )
-        self.gizmo = scene.add_transform_controls(
-            "/target", scale=GIZMO_SCALE, position=(0.0, 0.0, 1.3), line_width=2.0
-        )
         self._targets: deque[Array] = deque(maxlen=TRAIL)
         self._achieved: deque[Array] = deque(maxlen=TRAIL)
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import viser
-from flyinghand.groundstation.arbiter import TargetArbiter, TargetLimits
+from flyinghand.groundstation.arbiter import Idle, TargetArbiter, TargetLimits
 from flyinghand.groundstation.autopilot.handover import (
     Autopilot,
     AutopilotError,
@@ -40,6 +40,7 @@ from flyinghand.groundstation.cockpit import (
     link_lost,
     operator_message,
     possible_requests,
+    readiness_line,
     status_notice,
 )
 from flyinghand.groundstation.framegate import FrameGate, parse_shown
@@ -63,9 +64,10 @@ from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix, rot_z, y
 from flyinghand.shared.vehicle import VehicleParams
 from flyinghand.webui.autopilotpanel import AutopilotPanel
 from flyinghand.webui.frametag import FrameTagError, tag_jpeg
+from flyinghand.webui.gizmo import TargetGizmo
 from flyinghand.webui.playback import EpisodePlayback
 from flyinghand.webui.recordpanel import HOTKEYS, RecordControls, RecordPanel
-from flyinghand.webui.scene import VehicleScene
+from flyinghand.webui.scene import GIZMO_SCALE, VehicleScene
 from viser import _messages as viser_messages
 
 CAMERAS = ("base", "ee")
@@ -384,7 +386,9 @@ class GroundStation:
         self.last_gizmo_seq = -1
         self._gizmo_hint_at = -1e9
         """seq of the target sent for the newest gizmo update (for latency measurements)."""
-        self.scene.gizmo.on_update(self._on_gizmo)
+        self.gizmo = TargetGizmo(
+            self.server, self._on_gizmo, scale=GIZMO_SCALE, position=tuple(self.jog.pos)
+        )
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         self._stop = threading.Event()
@@ -524,6 +528,7 @@ class GroundStation:
         with self._lock:
             self.panels.pop(client.client_id, None)
         self.lease.release(client.client_id)
+        self.gizmo.attach(self.lease.holder)
 
     def _notify(self, panel: ClientPanel, title: str, body: str, *, error: bool = True) -> None:
         panel.notice.content = f"**{title}**: {body}"
@@ -544,6 +549,7 @@ class GroundStation:
         except LeaseError as e:
             self._notify(panel, "Control", str(e))
             return
+        self.gizmo.attach(self.lease.holder)
         if self.recording is not None and before not in (None, self.lease.holder):
             self.recording.event("takeover", f"browser {self.lease.holder} from {before}")
 
@@ -698,16 +704,13 @@ class GroundStation:
 
     # --- target ----------------------------------------------------------------------------
     def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
-        g = self.scene.gizmo
+        g = self.gizmo
         if event.client_id is None or not self.lease.is_controller(event.client_id):
-            # A watch-only browser dragged it: put it back where the commanded target is.
-            g.position = tuple(self.jog.pos)
-            g.wxyz = tuple(matrix_to_quat(self.jog.R))
-            return
+            return  # from a browser that just lost control (the gizmo left its view)
         # The gizmo was drawn at the autopilot's target (30 Hz): the drag goes on from there.
         self.hand_back("gizmo")
         self._observe()  # the newest mode, not the last tick's
-        if not self.arbiter.request(np.array(g.position), quat_to_matrix(np.array(g.wxyz))):
+        if not self.arbiter.request(g.position, quat_to_matrix(g.wxyz)):
             self._show_gizmo()  # not TRACKING: the target follows the EE, the gizmo goes back
             now = time.monotonic()
             panel = self.panels.get(event.client_id)
@@ -727,9 +730,7 @@ class GroundStation:
 
     def _show_gizmo(self) -> None:
         pose = self.arbiter.requested()
-        g = self.scene.gizmo
-        g.position = tuple(pose.pos)
-        g.wxyz = tuple(matrix_to_quat(pose.R))
+        self.gizmo.show(pose.pos, matrix_to_quat(pose.R))
 
     def _observe(self) -> tuple[msg.VehicleState | None, float | None, bool]:
         """The newest state, its age and whether the link is lost, fed to the arbiter (every
@@ -820,12 +821,12 @@ class GroundStation:
         out = self.autopilot.target(now) if self.autopilot.engaged else None
         with self._send_lock:  # one sender at a time (the gizmo sends at once, from its callback)
             outgoing = self.arbiter.next(now, autopilot=out)
-            if outgoing is None:
-                # A mode with nothing to stream: stop now. But not on a stale view of the state
-                # (another thread may have just seen it late): perhaps only this process was
-                # starved, and the relay's keep-alive decides. Stopping the relay on that view
-                # left onboard without a target for 0.3 s during drags: a HOLD.
-                if self.arbiter.link_ok:
+            if isinstance(outgoing, Idle):
+                # A mode with nothing to stream: stop now. But not without a fresh state
+                # (Idle.UNSURE): perhaps only this process was starved, and the relay's
+                # keep-alive decides. Stopping the relay on that view left onboard without a
+                # target for 0.3 s during drags: a HOLD.
+                if outgoing is Idle.STOP:
                     self.link.stop_targets()
                 return -1
             # Decided here, not read from ``autopilot.engaged`` later: a hand-back on another
@@ -870,11 +871,15 @@ class GroundStation:
             self.hand_back(f"gamepad ({self.pad_source})")
         self._autopilot_events()  # the autopilot's own hand-backs (mode change, policy error)
         moved = panel is not None and self.arbiter.step_jog(pad, now, dt)
+        self.gizmo.attach(holder)  # the gizmo follows the lease, however it changed
         # The gizmo shows the requested target: the autopilot's, the EE's outside TRACKING,
         # the jog's. Never otherwise: while the operator drags it, a write from this thread
         # between viser storing a drag update and the gizmo callback reading it lost the drop.
         if moved or self.autopilot.engaged or self.arbiter.following or not self.arbiter.ready:
             self._show_gizmo()
+        else:
+            pose = self.arbiter.requested()  # as dragged: for the browsers that only watch
+            self.gizmo.mark(pose.pos, matrix_to_quat(pose.R))
         sent = self.arbiter.current()
         if holder is not None and sent is not None and not lost:
             self.scene.show_commanded(sent.pos)
@@ -887,8 +892,7 @@ class GroundStation:
             ctrl = self.lease.is_controller(p.client.client_id)
             p.role.content = "**you have control**" if ctrl else "watch-only (e-stop works)"
             self._show_buttons(p, state, age, ctrl)
-            why = arm_readiness(state, age, ctrl)
-            p.readiness.content = "ready to arm" if why is None else f"not ready: {why}"
+            p.readiness.content = readiness_line(state, age, ctrl)
             if self.record is not None and p.record is not None:
                 self.record.show(p.record)
 

@@ -26,15 +26,16 @@ from flyinghand.shared import messages as msg
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.messages import Mode
 from flyinghand.webui.bench import _wait
+from flyinghand.webui.gizmo import owner_scope
 from flyinghand.webui.station import CAMERAS
 
-_CIRCLE = """([c, r, period]) => {
+_CIRCLE = """([c, r, period, owner]) => {
   const t0 = performance.now();
   window.__fhDrag = setInterval(() => {
     const a = 2 * Math.PI * (performance.now() - t0) / (1000 * period);
     window.__viserMutable.sendMessage({type: "TransformControlsUpdateMessage", name: "/target",
       wxyz: [1, 0, 0, 0], position: [c[0] + r * Math.cos(a) - r, c[1] + r * Math.sin(a), c[2]],
-      owner: ""});
+      owner: owner});
   }, 33);
 }"""
 RADIUS_M = 0.15
@@ -111,7 +112,7 @@ def _run(args: argparse.Namespace, onboard, link, station, updates) -> dict[str,
             wire.poll()
             repeats0, n_updates = link.relay.repeats, len(updates)
             frames0 = page.evaluate("() => window.__fhFrames.length")
-            page.evaluate(_CIRCLE, [centre, RADIUS_M, LAP_S])
+            page.evaluate(_CIRCLE, [centre, RADIUS_M, LAP_S, owner_scope(station.lease.holder)])
             holds, errors = 0, []
             t0 = time.monotonic()
             while (now := time.monotonic()) - t0 < args.seconds:
