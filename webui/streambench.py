@@ -125,14 +125,19 @@ def _run(args: argparse.Namespace, onboard, link, station, updates) -> dict[str,
                 wire.poll()
                 time.sleep(max(0.0, 0.1 - (time.monotonic() - now)))
             window = time.monotonic() - t0
+            # What the window saw, taken before the browser closes: its disconnect releases
+            # control, the stream stops and onboard holds 0.3 s later, by design (a bench that
+            # counted after closing reported that HOLD, and the gap before it, as the stream's).
+            wire.poll()
+            n_new = link.status_total - statuses0
+            new = list(link.statuses)[-n_new:] if n_new else []
             page.evaluate("() => clearInterval(window.__fhDrag)")
             records = page.evaluate(f"() => window.__fhFrames.slice({frames0})")
         finally:
             browser.close()
-    wire.poll()
-    new = list(link.statuses)[-(link.status_total - statuses0) :] if link.status_total else []
     stale = [s for s in new if s.code is msg.StatusCode.TARGET_STALE]
-    on_wire = stream_figures(np.array([t for t in wire.times if t >= t0 or np.isnan(t)]))
+    end = t0 + window
+    on_wire = stream_figures(np.array([t for t in wire.times if t0 <= t <= end or np.isnan(t)]))
     own = stream_figures(np.array(updates[n_updates:]))
     if on_wire is None or own is None:
         raise RuntimeError("the target stream did not run: no periods to measure")
