@@ -115,6 +115,10 @@ class Observer:
             sub.undeclare()
 
 
+HOLD_PERIOD_S = 0.02
+"""The healthy client's target period (50 Hz)."""
+
+
 class Holder:
     """Streams one fixed EE target at 50 Hz, and asks for TRACKING while onboard is not."""
 
@@ -133,7 +137,7 @@ class Holder:
             if i % 25 == 10 and state is not None and state.mode is not Mode.TRACKING:
                 self.link.send_mode("track")
             i += 1
-            time.sleep(0.02)
+            time.sleep(HOLD_PERIOD_S)
 
     def stop(self) -> None:
         self._stop.set()
@@ -167,6 +171,11 @@ def held_flight(
             stderr=subprocess.STDOUT,
         )
         link = VehicleLink(TransportConfig(connect=(endpoint,)), source="healthy")
+        # Through the relay process, as the ground station sends: this process's Python
+        # threads share one interpreter with the observer's 200 callbacks a second, beside
+        # the fault peers on a 2-core machine, and a target sent from here alone was once
+        # late by 0.3 s (a HOLD that was the test client's, not onboard's).
+        link.start_relay(HOLD_PERIOD_S)
         observer = Observer(link)
         holder = None
         try:
