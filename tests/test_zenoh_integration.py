@@ -51,6 +51,9 @@ def onboard(free_port, tmp_path):
         stderr=subprocess.STDOUT,
     )
     link = VehicleLink(TransportConfig(connect=(endpoint,)), source="test")
+    # Targets through the relay process, as the ground station sends them: from this process
+    # alone (normal priority, beside the camera callbacks) a CI run saw them 0.3 s late once.
+    link.start_relay(0.02)
     try:
         _wait(lambda: link.state.count > 50, 60, "state from the onboard process")
         yield proc, link, endpoint

@@ -69,6 +69,9 @@ def run_bench_recording(args: argparse.Namespace) -> int:
     )
     os.nice(3)  # recording yields to the onboard loop (on a vehicle they are two machines)
     link = VehicleLink(TransportConfig(connect=(endpoint,)))
+    # The pilot's targets go through the relay process, as the ground station's do: this
+    # process is niced and encodes video, and its own puts were once 0.3 s late (a HOLD).
+    link.start_relay(1 / 30)
     stop = threading.Event()
     target: list[Command] = []
     periods: list[float] = []
