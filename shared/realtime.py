@@ -36,8 +36,11 @@ def freeze_startup_heap() -> None:
     gc.freeze()
 
 
-ZENOH_THREADS = ("acc-", "app-", "net-", "rx-", "tx-")
-"""Name prefixes of Zenoh's runtime threads (acceptor, application, network, receive, send)."""
+ZENOH_THREADS = ("acc-", "rx-")
+"""Name prefixes of the Zenoh runtime threads a subscriber's samples pass through: the acceptor's
+(its reactor watches every accepted link's socket) and the receive threads (they decode and run
+the callbacks). Its application, network and send threads are not among them: at real-time
+priority they took the CPU from everything else under a flood of bad payloads."""
 
 
 def promote_threads(
