@@ -173,14 +173,15 @@ def run_onboard(args: argparse.Namespace) -> int:
         )
         freeze_startup_heap()
         if args.clock == "realtime" and args.rt_priority > 0:
-            # Zenoh's acceptor thread as well as its receive threads: a socket's readiness is
-            # dispatched by the reactor of the runtime that accepted it ("acc-0"), and only
-            # then are the receive threads woken. At normal priority, beside a
-            # software-rendering browser and the twin's renderers on a 2-core machine, it
-            # waited up to 0.45 s for a CPU while the ground's targets sat in the socket (read
-            # from /proc/net/tcp): a target-stale HOLD. Not all of Zenoh's threads: with its
-            # send and application threads real-time too, a flood of bad payloads cost the
-            # loop overruns (26 in 5 s in CI).
+            # Zenoh's acceptor, receive and send threads: a socket's readiness is dispatched
+            # by the reactor of the runtime that accepted it ("acc-0"), and only then are the
+            # receive threads woken. At normal priority, beside a software-rendering browser
+            # and the twin's renderers on a 2-core machine, it waited up to 0.45 s for a CPU
+            # while the ground's targets sat in the socket (read from /proc/net/tcp): a
+            # target-stale HOLD. The send threads the same way out: at normal priority 12 % of
+            # the states a put queued never reached the ground in CI. Not its application and
+            # network threads: with those real-time too, a flood of bad payloads cost the loop
+            # overruns (26 in 5 s in CI).
             promote_threads(ZENOH_THREADS, max(1, args.rt_priority - 2), "zenoh thread")
             take_realtime_priority(args.rt_priority, "control loop")
         service.run(duration=args.duration)

@@ -36,11 +36,12 @@ def freeze_startup_heap() -> None:
     gc.freeze()
 
 
-ZENOH_THREADS = ("acc-", "rx-")
-"""Name prefixes of the Zenoh runtime threads a subscriber's samples pass through: the acceptor's
-(its reactor watches every accepted link's socket) and the receive threads (they decode and run
-the callbacks). Its application, network and send threads are not among them: at real-time
-priority they took the CPU from everything else under a flood of bad payloads."""
+ZENOH_THREADS = ("acc-", "rx-", "tx-")
+"""Name prefixes of the Zenoh runtime threads a sample passes through: the acceptor's (its
+reactor watches every accepted link's socket), the receive threads (they decode and run the
+callbacks) and the send threads (they write what a put queued). Its application and network
+threads are not among them: with those real-time too, a flood of bad payloads cost the loop
+overruns."""
 
 
 def promote_threads(

@@ -38,12 +38,12 @@ pytestmark = [
     pytest.mark.skipif(
         shutil.which(CHROMIUM) is None, reason=f"{CHROMIUM} missing (apt-get install chromium)"
     ),
-    # Known open defect (issue 12, point 2): on a 2-core VM running the twin, the station and
-    # a software-rendering browser, onboard still finds the target stream silent for 0.3 s
-    # (a target-stale HOLD, "no command of any kind for 0.31 s") in about half the runs,
-    # mostly while the gizmo is dragged. The test runs in full and reports it; it is not yet
-    # a gate. Remove this mark once it passes 5 runs in a row.
-    pytest.mark.xfail(reason="target-stale HOLDs while dragging (issue 12)", strict=False),
+    # Not yet a gate (issue 12): it has not passed 5 runs in a row here. The target-stale
+    # HOLDs it was first marked for are fixed (onboard's Zenoh acceptor thread ran at normal
+    # priority); the runs since failed on the time limit with the browser niced, and once on
+    # the target running ~2 m away after Track (cause not found). Remove this mark once it
+    # passes 5 runs in a row.
+    pytest.mark.xfail(reason="not yet 5 passes in a row (issue 12)", strict=False),
 ]
 
 
@@ -233,31 +233,45 @@ def sim(free_port):
         print("".join(s.lines[-60:]))
 
 
+@pytest.mark.timeout(540)  # a slow page on this machine: each step has its own wait
 def test_a_newcomer_flies_the_quickstart(sim):
     from playwright.sync_api import sync_playwright
 
     s, w = sim
     with sync_playwright() as pw:
-        browser = launch_chromium(pw)
+        # Not niced, as a person's browser is not: the onboard loop and the target relay run
+        # SCHED_FIFO and a browser cannot delay them. Niced to 15 beside the twin's renderers,
+        # each of the page's input events waited ~1.7 s for a CPU and the flow outran the
+        # test's time limit (two runs in 300 s: at the drag and the watch-only page).
+        browser = launch_chromium(pw, nice=0)
         try:
             _fly(browser, s, w)
         finally:
             browser.close()
 
 
+def _phase(t0: float, what: str) -> None:
+    """Print how long the flow took to get here (on this machine a slow page is the usual
+    cause of a timeout, and this says which step waited)."""
+    print(f"[{time.monotonic() - t0:6.1f} s] {what}", flush=True)
+
+
 def _fly(browser, s: Sim, w: Watcher) -> None:
+    t0 = time.monotonic()
     page = browser.new_page(viewport=VIEWPORT)
     page.goto(s.url)
     page.get_by_text("you have control").wait_for(timeout=60_000)
     wait_for(lambda: w.mode() is Mode.DISARMED, 60, "the vehicle on the ground, disarmed")
     page.get_by_role("button", name="DISARMED", exact=True).wait_for(timeout=20_000)
     _shot(page, "1_default")
+    _phase(t0, "page loaded, vehicle disarmed")
 
     # Arm + take off: press and hold 1 s.
     _hold(page, "Arm + take off (hold 1 s)")
     wait_for(lambda: w.mode() is Mode.HOVER, 10, "HOVER after the hold")
     wait_for(lambda: w.state.base_pos[2] > 0.9, 30, "the take-off")
     time.sleep(2.0)  # settled in the hover, as an operator would wait to see
+    _phase(t0, "hovering")
 
     # Track target: accepted on the first press.
     _click(page, "Track target")
@@ -270,6 +284,7 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
     page.get_by_role("button", name="TRACKING", exact=True).wait_for(timeout=10_000)
     time.sleep(1.0)
     _shot(page, "2_tracking")
+    _phase(t0, "tracking")
 
     # Drag the gizmo's arrow 0.3 m in the 3D view: the EE follows, no HOLD on the way.
     from flyinghand.webui.scene import GIZMO_SCALE
@@ -277,7 +292,7 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
     view = View(page)
     start = np.array(w.state.ee_target_pos)
     t_drag = time.monotonic()
-    axis = _drag_arrow(page, view, start, GIZMO_SCALE)
+    axis = _drag_arrow(page, view, start, GIZMO_SCALE, steps=30)
 
     def along() -> float:
         return float((np.array(w.state.ee_target_pos) - start) @ axis)
@@ -296,6 +311,7 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
     assert moved < DRAG_M + 0.08, f"the target moved {moved:.3f} m for a {DRAG_M} m drag"
     assert w.modes_since(t_drag) == {Mode.TRACKING}, w.modes_since(t_drag)
     assert w.modes_since(t_track) == {Mode.TRACKING}, "left TRACKING while the operator flew"
+    _phase(t0, "dragged, the EE followed")
 
     # A second browser without the token watches: it changes nothing, but it can e-stop.
     watcher_page = browser.new_context(viewport=VIEWPORT).new_page()
@@ -311,6 +327,7 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
     time.sleep(1.0)
     assert np.linalg.norm(np.array(w.state.ee_target_pos) - target) < 0.02, "watcher moved it"
     assert w.mode() is Mode.TRACKING
+    _phase(t0, "the watch-only browser changed nothing")
 
     # Land (hold), then E-STOP from the watch-only browser.
     _hold(page, "Land (hold 1 s)")
@@ -320,6 +337,8 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
     page.get_by_role("button", name="ESTOP", exact=True).wait_for(timeout=10_000)
     time.sleep(1.0)
     _shot(page, "3_estop")
+    _phase(t0, "landing, then e-stopped from the watch-only browser")
+    watcher_page.close()  # its software rendering slows the one page still to be watched
 
     # The onboard process dies: the page says LINK LOST, the ground station stays up.
     os.kill(s.onboard_pid(), signal.SIGKILL)
@@ -329,3 +348,4 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
     _shot(page, "4_link_lost")
     assert s.proc.poll() is None, "flyinghand sim exited with the onboard process"
     wait_for(lambda: any("stays up" in line for line in s.lines), 10, "the terminal saying why")
+    _phase(t0, "LINK LOST shown, the ground station up")
