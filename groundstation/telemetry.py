@@ -84,6 +84,10 @@ PLOTS: dict[str, PlotSpec] = {
 }
 
 
+PLOT_POINTS = 400
+"""Points per plotted series sent to a browser, at most."""
+
+
 class TelemetryHistory:
     """The last ``window_s`` seconds of each plotted quantity, sampled as telemetry arrives."""
 
@@ -108,8 +112,15 @@ class TelemetryHistory:
     def __len__(self) -> int:
         return len(self._t)
 
-    def plot_data(self, key: str, now: float) -> tuple[np.ndarray, ...]:
-        """(seconds relative to ``now``, one array per series) over the window."""
+    def plot_data(
+        self, key: str, now: float, max_points: int = PLOT_POINTS
+    ) -> tuple[np.ndarray, ...]:
+        """(seconds relative to ``now``, one array per series) over the window, as float32, at
+        most ``max_points`` long: beyond that each run of rows becomes its first and last time
+        with each series' minimum and maximum, so a spike still shows (a stride would drop it).
+        A plot a few hundred pixels wide shows no more, and the full 100 Hz window (~2,000
+        rows a series, five plots four times a second) was most of the ~0.6 MB/s the station
+        sent every browser."""
         cols = [i for i, (k, _) in enumerate(self._columns) if k == key]
         if not cols:
             raise KeyError(f"no plot named {key!r} (have: {', '.join(PLOTS)})")
@@ -118,4 +129,11 @@ class TelemetryHistory:
         # Rows without this quantity (no latency sample yet) are left out rather than sent as
         # NaN, which breaks the plot's auto-scaling.
         keep = (t >= now - self.window_s) & np.isfinite(rows).all(axis=1)
-        return (t[keep] - now, *rows[keep].T)
+        t, rows = t[keep] - now, rows[keep]
+        if len(t) > max_points:
+            starts = np.linspace(0, len(t), max_points // 2, endpoint=False).astype(int)
+            ends = np.append(starts[1:], len(t)) - 1
+            t = np.stack([t[starts], t[ends]], axis=1).ravel()
+            lo, hi = np.minimum.reduceat(rows, starts), np.maximum.reduceat(rows, starts)
+            rows = np.stack([lo, hi], axis=1).reshape(-1, rows.shape[1])
+        return (t.astype(np.float32), *rows.T.astype(np.float32))

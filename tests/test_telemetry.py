@@ -70,6 +70,21 @@ def test_history_keeps_the_window_and_splits_series():
         h.plot_data("speed", now=3.0)
 
 
+def test_a_long_history_is_plotted_in_few_points_with_its_spikes():
+    h = TelemetryHistory(window_s=20.0)
+    for i in range(2000):  # 20 s at 100 Hz, one 1-sample spike in the solve time
+        h.add(0.01 * i, telemetry(0.01, 80.0 if i == 1234 else 5.0, l1=(-1.0,) * 6), None)
+    t, solve = h.plot_data("solve", now=19.99, max_points=400)
+    assert len(t) == len(solve) == 400
+    assert solve.max() == 80.0 and solve.min() == 5.0  # kept, not strided away
+    assert np.all(np.diff(t) >= 0) and t[0] == pytest.approx(-19.99, abs=1e-4)
+    assert t[-1] == pytest.approx(0.0, abs=1e-6)
+    _, fx, _, _ = h.plot_data("l1_force", now=19.99, max_points=400)
+    assert np.all(fx == -1.0)
+    short, _ = h.plot_data("solve", now=19.99, max_points=4000)
+    assert len(short) == 2000  # under the limit: every row
+
+
 def test_frame_tag_round_trip_leaves_the_picture_unchanged():
     img = np.full((48, 64, 3), 120, np.uint8)
     img[10:20, 10:30] = (0, 200, 40)
