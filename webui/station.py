@@ -176,7 +176,9 @@ _BROWSER_GLUE = """
   // Hold-to-confirm, timed in the page: pointer down on a hold button starts a 1 s fill on
   // it; reaching the end sends one "held", letting go early one "miss" with how long it was
   // held. (Timed in the station from a stream of hold events, a software-rendering page
-  // delivered them 0.5 s apart and no hold confirmed.)
+  // delivered them 0.5 s apart and no hold confirmed.) Timed by the events' own stamps (when
+  // the browser took the input), not by when a handler ran: behind a busy main thread a
+  // 1.6 s press reached both handlers back to back and counted as a miss.
   window.__fhGlue.holdButtons = %(hold_buttons)s;  // label -> mode request
   window.__fhGlue.held = "%(held)s";
   if (!window.__fhHolds) {
@@ -188,13 +190,13 @@ _BROWSER_GLUE = """
     document.head.appendChild(css);
     let hold = null;
     const report = (what) => send(window.__fhGlue.held, `${what}@${performance.now()}`);
-    const end = () => {
+    const end = (e) => {
       if (!hold) return;
       const h = hold;
       hold = null;
       clearTimeout(h.timer);
       h.button.classList.remove("fh-holding");
-      const s = (performance.now() - h.t0) / 1000;
+      const s = (((e && e.timeStamp) || performance.now()) - h.t0) / 1000;
       if (h.fired) return;
       if (s >= %(hold_s)s) report(`held:${h.request}`);  // the timer was late: it counts
       else report(`miss:${h.request}:${s.toFixed(1)}`);
@@ -204,7 +206,7 @@ _BROWSER_GLUE = """
       const request = b && window.__fhGlue.holdButtons[b.textContent.trim()];
       if (!request || b.disabled) return;
       end();
-      hold = {button: b, request, t0: performance.now(), fired: false};
+      hold = {button: b, request, t0: e.timeStamp || performance.now(), fired: false};
       b.classList.add("fh-holding");
       const h = hold;
       h.timer = setTimeout(() => { h.fired = true; report(`held:${request}`); }, %(hold_ms)d);
