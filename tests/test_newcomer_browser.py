@@ -331,7 +331,16 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
 
     # Land (hold), then E-STOP from the watch-only browser.
     _hold(page, "Land (hold 1 s)")
-    wait_for(lambda: w.mode() is Mode.LAND, 10, "LAND after the hold")
+    try:
+        wait_for(lambda: w.mode() is Mode.LAND, 10, "LAND after the hold")
+    except AssertionError:
+        # Seen twice after the watch-only phase, cause not found yet: what the page showed.
+        _shot(page, "land_not_taken")
+        box = page.get_by_role("button", name="Land (hold 1 s)", exact=True).bounding_box()
+        raise AssertionError(
+            f"no LAND after holding Land (button at {box}; page text: "
+            f"{page.inner_text('body')[:1500]!r})"
+        ) from None
     _click(watcher_page, "E-STOP (Esc)")
     wait_for(lambda: w.mode() is Mode.ESTOP, 5, "ESTOP from the watch-only browser")
     page.get_by_role("button", name="ESTOP", exact=True).wait_for(timeout=10_000)
