@@ -178,10 +178,11 @@ def run_onboard(args: argparse.Namespace) -> int:
             # receive threads woken. At normal priority, beside a software-rendering browser
             # and the twin's renderers on a 2-core machine, it waited up to 0.45 s for a CPU
             # while the ground's targets sat in the socket (read from /proc/net/tcp): a
-            # target-stale HOLD. The send threads the same way out: at normal priority 12 % of
-            # the states a put queued never reached the ground in CI. Not its application and
-            # network threads: with those real-time too, a flood of bad payloads cost the loop
-            # overruns (26 in 5 s in CI).
+            # target-stale HOLD. The send threads the same way out: with them at normal
+            # priority, 12 % of the states onboard put never reached a ground subscriber in one
+            # CI run (the test asks for 98 %, met again with them real-time). Not its
+            # application and network threads: with those real-time too, a flood of bad
+            # payloads cost the loop overruns (26 in 5 s in CI).
             promote_threads(ZENOH_THREADS, max(1, args.rt_priority - 2), "zenoh thread")
             take_realtime_priority(args.rt_priority, "control loop")
         service.run(duration=args.duration)

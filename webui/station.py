@@ -177,8 +177,8 @@ _BROWSER_GLUE = """
   // it; reaching the end sends one "held", letting go early one "miss" with how long it was
   // held. (Timed in the station from a stream of hold events, a software-rendering page
   // delivered them 0.5 s apart and no hold confirmed.) Timed by the events' own stamps (when
-  // the browser took the input), not by when a handler ran: behind a busy main thread a
-  // 1.6 s press reached both handlers back to back and counted as a miss.
+  // the browser took the input), not by when a handler ran, which behind a busy main thread
+  // can be back to back for a press held longer than 1 s.
   window.__fhGlue.holdButtons = %(hold_buttons)s;  // label -> mode request
   window.__fhGlue.held = "%(held)s";
   if (!window.__fhHolds) {
