@@ -4,14 +4,14 @@ misbehaving peers as separate processes and a healthy client holding a fixed EE 
 (``flyinghand.onboard.bench.link``; ``flyinghand bench link`` prints the same figures).
 
 Bounds (issue 11): the EE within 3 cm of the held target, the process alive, and the loop's
-timing held against what the same process gave a moment before with no faulty peer — wide
-enough for a 2-core VM's own noise, far below what waiting on the network costs (see the
-bounds below). Issue 11's absolute figures (period p99 <= 12 ms, max
-<= 30 ms, no overrun, state >= 95 Hz) depend on the machine as much as on the code: the loop
-needs ~8.5 ms of each 10 ms tick on a slow 2-core VM, where a quiet loop's p99 alone reaches
-16-26 ms. They are `flyinghand bench link`'s, which prints both windows. On the code before
-issue 11 the faults cost the loop seconds (slow subscriber: max 5186 ms, EE 292 cm; flood:
-state 19 Hz, 278 overruns in 3 s, EE 102 cm): every bound here fails on it.
+period p99 <= 12 ms, max <= 30 ms, no overrun, state >= 95 Hz — whenever the same process met
+those with no faulty peer in a quiet window just before. A 2-core VM in its slow hours misses
+them with no fault at all (the loop needs ~8.5 ms of each 10 ms tick there, and a quiet loop's
+p99 alone reached 16-26 ms); then the fault window is held against the quiet one instead, wide
+enough for the VM's own noise, far below what waiting on the network costs (see the bounds
+below). Each run prints which bounds it used. On the code before issue 11 (77a3e4a^, run with
+this file's client and peers) the faults cost the loop seconds: slow subscriber max 5034 ms,
+539 overruns, EE 695 cm; flood: p99 192 ms, state 32 Hz, EE 224 cm, onboard dead.
 """
 
 from __future__ import annotations
@@ -52,11 +52,21 @@ def flight(tmp_path):
             yield f
     finally:
         if log_path.exists():
-            print(log_path.read_text()[-3000:])
+            print(log_path.read_text(errors="replace")[-3000:])
 
 
 def _summary(fig: dict) -> str:
     return ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in fig.items())
+
+
+def _machine_holds_the_bounds(quiet: dict) -> bool:
+    """Whether the loop met issue 11's absolute bounds with no faulty peer at all."""
+    return (
+        quiet["loop_period_ms_p99"] <= PERIOD_P99_MS
+        and quiet["loop_period_ms_max"] <= PERIOD_MAX_MS
+        and quiet["loop_overruns"] == 0
+        and quiet["state_rate_hz"] >= STATE_RATE_HZ
+    )
 
 
 def _assert_loop_held(fig: dict, quiet: dict, *, modes: set[str]) -> None:
@@ -65,8 +75,17 @@ def _assert_loop_held(fig: dict, quiet: dict, *, modes: set[str]) -> None:
     assert fig["onboard_alive"] == 1, "the onboard process died"
     assert fig["ee_deviation_cm_max"] <= EE_BOUND_CM, summary
     assert set(fig["modes"].split(",")) <= modes, summary
-    # Timing against the quiet window (floored at the issue's absolute bounds: on a fast
-    # machine those are the ones that count).
+    if _machine_holds_the_bounds(quiet):
+        # The machine can hold the issue's figures: the fault must not cost any of them.
+        print("bounds: issue 11's absolute ones (the quiet window met them)")
+        assert fig["loop_period_ms_p99"] <= PERIOD_P99_MS, summary
+        assert fig["loop_period_ms_max"] <= PERIOD_MAX_MS, summary
+        assert fig["loop_overruns"] == 0, summary
+        assert fig["state_rate_hz"] >= STATE_RATE_HZ, summary
+        return
+    # A VM in its slow hours misses them with no fault at all: hold the fault window against
+    # the quiet one instead.
+    print("bounds: against the quiet window (it missed the absolute ones)")
     p99_bound = max(PERIOD_P99_MS, P99_SLACK * quiet["loop_period_ms_p99"])
     assert fig["loop_period_ms_p99"] <= p99_bound, summary
     max_bound = max(PERIOD_MAX_MS, quiet["loop_period_ms_max"] + MAX_SLACK_MS)
