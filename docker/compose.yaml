@@ -15,7 +15,7 @@ services:
   ground:
     build: { context: .., dockerfile: docker/Dockerfile }
     command: ["ground", "--connect", "tcp/onboard:7447", "--host", "0.0.0.0", "--port", "8080"]
-    ports: ["127.0.0.1:8080:8080"]
+    ports: ["127.0.0.1:8080:8080", "127.0.0.1:8081:8081"]  # the UI, its camera feeds
     depends_on: { onboard: { condition: service_healthy } }
   demos:
     profiles: ["demos"]

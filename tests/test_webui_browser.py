@@ -133,27 +133,31 @@ def test_cockpit_in_the_browser(browser, flight):
     # The token from the URL gives this browser control.
     page.get_by_text("you have control").wait_for(timeout=30_000)
 
-    # Both camera feeds update: their <img> sources change.
-    def sources():
-        return page.eval_on_selector_all("img", "els => els.map(e => e.src)")
+    # Both camera feeds are drawn, off the page's main thread: a canvas in each camera's place
+    # (its control handed to the page's camera worker), and the worker's records of the frames
+    # it drew (camera, seq, capture ms, drawn ms; each frame identified by its JPEG tag).
+    wait_for(
+        lambda: page.eval_on_selector_all("[data-fh-camera] canvas", "els => els.length") == 2,
+        30,
+        "a canvas for each camera",
+    )
 
-    first = wait_for(lambda: [s for s in sources() if s.startswith("blob:")], 30, "camera images")
-    assert len(first) >= 2
-    wait_for(lambda: len(set(sources()) - set(first)) >= 2, 10, "new camera frames")
-
-    # The page reports each frame it decoded (by the frame's JPEG tag), the station paces this
-    # browser's frames by those reports, and shows rate and capture -> shown age per browser.
-    def decoded():
+    def drawn():
         f = page.evaluate("() => window.__fhFrames")
         return f if {r[0] for r in f} >= {"base", "ee"} else None
 
-    frames = wait_for(decoded, 15, "decoded frames of both cameras")
-    assert all(0 < r[3] - r[2] < 10_000 for r in frames)  # capture -> decoded, ms
+    frames = wait_for(drawn, 15, "drawn frames of both cameras")
+    assert all(0 < r[3] - r[2] < 10_000 for r in frames)  # capture -> drawn, ms
+    seqs = [r[1] for r in frames if r[0] == "base"]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)  # newer each time, no repeats
+    # The worker answers each drawn frame on its feed socket; the station paces this browser's
+    # frames by those answers and shows rate and capture -> shown age per browser.
     panel = next(
         p for p in station.panels.values() if station.lease.is_controller(p.client.client_id)
     )
-    wait_for(lambda: all(g.shown > 0 for g in panel.gates.values()), 10, "frames acknowledged")
-    assert all(g.latency_p50_ms() is not None for g in panel.gates.values())
+    gates = wait_for(lambda: station.feeds.gates(panel.client.client_id), 10, "the feed open")
+    wait_for(lambda: all(g.shown > 0 for g in gates.values()), 10, "frames acknowledged")
+    assert all(g.latency_p50_ms() is not None for g in gates.values())
     page.get_by_text("ms capture→shown").first.wait_for(timeout=10_000)
     # Status line: link latency and jitter from command -> ack; telemetry plots on demand.
     page.get_by_text("command→ack").first.wait_for(timeout=10_000)

@@ -16,12 +16,16 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING
 
 from flyinghand.groundstation.lease import new_token
 from flyinghand.groundstation.link import VehicleLink
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.transport import DEFAULT_ENDPOINT, TransportConfig
 from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH, load_vehicle_params
+
+if TYPE_CHECKING:  # (imported where used: viser is slow to import)
+    from flyinghand.webui.station import GroundStation
 
 
 def add_ground_args(p: argparse.ArgumentParser, *, with_connect: bool = True) -> None:
@@ -143,9 +147,15 @@ def _serve_until_signal(extra_alive=lambda: True) -> None:
         pass
 
 
+def _announce(station: GroundStation) -> None:
+    print(f"ground station: open {station.url}", flush=True)
+    # A second port: a remote browser needs both (a firewall or a forwarded port too).
+    print(f"camera feeds: {station.feed_url} (the page connects to it)", flush=True)
+
+
 def run_ground(args: argparse.Namespace) -> int:
     link, station = open_station(args, args.connect or [DEFAULT_ENDPOINT])
-    print(f"ground station: open {station.url}", flush=True)
+    _announce(station)
     try:
         _serve_until_signal()
     finally:
@@ -260,7 +270,7 @@ def run_sim(args: argparse.Namespace) -> int:
             )
             return 1
         link, station = open_station(args, [endpoint], restart_vehicle=onboard.restart)
-        print(f"ground station: open {station.url}", flush=True)
+        _announce(station)
         try:
             # A --duration run ends with the onboard service; otherwise only a signal ends it.
             def keep_serving() -> bool:

@@ -14,10 +14,11 @@ onboard tick that accepts it (<= 10 ms), and the state message back — an upper
 onboard-applied. ``station_to_ack`` is the second part alone (the ground's command -> ack).
 
 Camera latency runs from the twin's capture (wall clock, taken when the renderer is handed the
-state) until the browser has decoded the frame (``img.decode()`` of the displayed image, as the
-station's page script reports it; the frame is identified by the tag the station writes into
-the JPEG's comment segment). The station sends each browser a frame only when it has shown the
-previous one (``FrameGate``), so a slow browser gets fewer, fresh frames rather than a queue.
+state) until the page's camera worker has decoded the frame and drawn it into its canvas
+(``webui/camerafeed.py``; the frame is identified by the tag the station writes into the
+JPEG's comment segment). The feed server sends each browser a frame only when it has drawn
+the previous one (``FrameGate``), so a slow browser gets fewer, fresh frames rather than a
+queue.
 """
 
 from __future__ import annotations

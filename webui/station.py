@@ -8,13 +8,14 @@ in ``flyinghand.groundstation`` (lease, cockpit, teleop); this module only wires
 Browser glue (the one place this relies on viser internals, pinned at viser 1.1.1 and covered
 by the browser tests): a script sent to each browser reads ``?token=`` from the page URL and
 fills the panel's token field, polls ``navigator.getGamepads()`` into a hidden field, and maps
-the Escape key to the e-stop button; camera JPEGs are passed to the image widget as they came
-from the vehicle, without re-encoding.
+the Escape key to the e-stop button, and starts the page's camera worker (``camerafeed``),
+which draws the vehicle's JPEGs, as they came, off the page's main thread.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import threading
 import time
@@ -43,7 +44,6 @@ from flyinghand.groundstation.cockpit import (
     readiness_line,
     status_notice,
 )
-from flyinghand.groundstation.framegate import FrameGate, parse_shown
 from flyinghand.groundstation.hostpad import HostGamepad
 from flyinghand.groundstation.lease import ControlLease, LeaseError
 from flyinghand.groundstation.link import Stream, VehicleLink
@@ -63,13 +63,15 @@ from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix, rot_z, yaw_of
 from flyinghand.shared.vehicle import VehicleParams
 from flyinghand.webui.autopilotpanel import AutopilotPanel
-from flyinghand.webui.frametag import FrameTagError, tag_jpeg
+from flyinghand.webui.camerafeed import PATH as FEED_PATH
+from flyinghand.webui.camerafeed import WORKER_JS, CameraFeedServer
 from flyinghand.webui.gizmo import TargetGizmo
 from flyinghand.webui.playback import EpisodePlayback
 from flyinghand.webui.recordpanel import HOTKEYS, RecordControls, RecordPanel
 from flyinghand.webui.scene import GIZMO_SCALE, VehicleScene
 from viser import _messages as viser_messages
 
+_log = logging.getLogger(__name__)
 CAMERAS = ("base", "ee")
 MODE_COLOUR = {
     Mode.ESTOP: "red",
@@ -140,39 +142,40 @@ _BROWSER_GLUE = """
       send("%(pad)s", JSON.stringify({axes, buttons, t: performance.now()}));
     }, 20),
   };
-  window.__fhGlue.frames = %(frames)s;  // camera -> its report field
-  if (!window.__fhFrames) {
-    // Report each camera frame once the displayed <img> has decoded it (camera, seq, capture
-    // -> decoded ms): the station sends this browser its next frame only then. The blob behind
-    // each image URL is kept until then to read the frame's tag (a JPEG comment).
+  // Camera feeds: a Web Worker reads this browser's feed socket (webui/camerafeed.py),
+  // decodes each JPEG and draws it into an OffscreenCanvas in the Cameras folder, so no step
+  // of a frame waits for this (main) thread; it answers each drawn frame on its socket and
+  // hands the records (camera, seq, capture ms, drawn ms) here in batches, for benchmarks.
+  if (!window.__fhFeeds) {
     window.__fhFrames = [];
-    const blobs = new Map();
-    const create = URL.createObjectURL.bind(URL), revoke = URL.revokeObjectURL.bind(URL);
-    URL.createObjectURL = (obj) => {
-      const url = create(obj);
-      if (obj instanceof Blob && obj.type === "image/jpeg") blobs.set(url, obj);
-      return url;
+    const worker = new Worker(URL.createObjectURL(
+      new Blob([%(feed_worker)s], {type: "text/javascript"})));
+    worker.onmessage = (e) => {
+      window.__fhFrames.push(...e.data);
+      if (window.__fhFrames.length > 20000) window.__fhFrames.splice(0, 10000);
     };
-    URL.revokeObjectURL = (url) => { revoke(url); setTimeout(() => blobs.delete(url), 2000); };
-    document.addEventListener("load", (e) => {
-      const img = e.target, blob = img instanceof HTMLImageElement && blobs.get(img.src);
-      if (!blob) return;
-      blobs.delete(img.src);
-      img.decode().catch(() => {}).then(async () => {
-        const t = performance.timeOrigin + performance.now();
-        const head = new Uint8Array(await blob.slice(0, 96).arrayBuffer());
-        if (head[2] !== 0xff || head[3] !== 0xfe) return;
-        const tag = new TextDecoder().decode(head.slice(6, 4 + ((head[4] << 8) | head[5])));
-        const [fh, cam, seq, capture] = tag.split(":");
-        if (fh !== "fh") return;
-        const rec = [cam, +seq, 1000 * +capture, t];
-        window.__fhFrames.push(rec);
-        if (window.__fhFrames.length > 20000) window.__fhFrames.splice(0, 10000);
-        const field = window.__fhGlue.frames[cam];
-        if (field) send(field, `${cam}:${seq}:${(t - rec[2]).toFixed(1)}`);
-      });
-    }, true);
+    // The folder's placeholders come and go with React's renders: a canvas for each new one.
+    let queued = false;
+    const attach = () => {
+      queued = false;
+      for (const slot of document.querySelectorAll("[data-fh-camera]")) {
+        if (slot.querySelector("canvas")) continue;
+        const c = document.createElement("canvas");
+        c.width = 640; c.height = 480;
+        c.style.cssText = "width:100%%;display:block;background:#1a1b1e";
+        slot.appendChild(c);
+        const off = c.transferControlToOffscreen();
+        worker.postMessage({camera: slot.dataset.fhCamera, canvas: off}, [off]);
+      }
+    };
+    new MutationObserver(() => {
+      if (!queued) { queued = true; setTimeout(attach, 100); }
+    }).observe(document.body, {childList: true, subtree: true});
+    window.__fhFeeds = {worker, attach};
   }
+  window.__fhFeeds.worker.postMessage({
+    url: `ws://${location.hostname}:%(feed_port)d/cameras?client=%(client_id)d`});
+  window.__fhFeeds.attach();
   // Hold-to-confirm, timed in the page: pointer down on a hold button starts a 1 s fill on
   // it; reaching the end sends one "held", letting go early one "miss" with how long it was
   // held. (Timed in the station from a stream of hold events, a software-rendering page
@@ -266,11 +269,7 @@ class ClientPanel:
     pad_field: viser.GuiInputHandle
     estop: viser.GuiButtonHandle
     notice: viser.GuiMarkdownHandle
-    images: dict[str, viser.GuiImageHandle]
     camera_line: viser.GuiMarkdownHandle
-    frames_fields: dict[str, viser.GuiInputHandle]
-    """One per camera: two reports to one field in the same instant would merge into one."""
-    gates: dict[str, FrameGate] = field(default_factory=dict)
     pad: PadState | None = None
     pad_clock: SenderClock = field(default_factory=SenderClock)
     pad_estop: PressEdge = field(default_factory=PressEdge)
@@ -301,10 +300,13 @@ class GroundStation:
         playback: str | Path | None = None,
         policy: str | Path | None = None,
         restart_vehicle: Callable[[], str] | None = None,
+        feed_port: int | None = None,
     ) -> None:
         """``policy``: the Autopilot folder's policy path to start with (loaded on request).
         ``restart_vehicle``: starts the vehicle again (``flyinghand sim``'s twin) and says
-        what it did; offered in the page while the link is lost."""
+        what it did; offered in the page while the link is lost. ``feed_port``: the camera
+        feeds' port (default: the UI's + 1, or a free one if that is taken; ``feed_url`` says
+        which)."""
         self.link = link
         self.params = params
         self.lease = ControlLease(token)
@@ -321,6 +323,8 @@ class GroundStation:
         """Whether the target being sent now is the autopilot's (set before each send)."""
         self.server = viser.ViserServer(host=host, port=port, label="flyinghand ground station")
         self.host, self.port = host, self.server.get_port()
+        feed_port = self.port + 1 if feed_port is None else feed_port
+        self.feeds = _feed_server(self.link, host, feed_port)
         cam = self.server.initial_camera
         cam.position, cam.look_at = INITIAL_CAMERA.position, INITIAL_CAMERA.look_at
         cam.up, cam.fov = INITIAL_CAMERA.up, INITIAL_CAMERA.fov
@@ -410,6 +414,10 @@ class GroundStation:
         return self.arbiter.ready
 
     @property
+    def feed_url(self) -> str:
+        return f"ws://{self.host}:{self.feeds.port}{FEED_PATH}"
+
+    @property
     def url(self) -> str:
         return f"http://{self.host}:{self.port}/?token={self.lease.token}"
 
@@ -431,19 +439,16 @@ class GroundStation:
             self.recording.close()  # an unfinished take is not part of the dataset
         if self.playback is not None:
             self.playback.stop()
+        self.feeds.close()
         self.server.stop()
 
     # --- per-browser panel -----------------------------------------------------------------
     def _on_connect(self, client: viser.ClientHandle) -> None:
         g = client.gui
-        blank = np.zeros((48, 64, 3), np.uint8)
         with g.add_folder("Cameras", order=self._camera_order + 0.1):
-            camera_line = g.add_markdown("")
-            images = {name: g.add_image(blank, label=f"{name} camera") for name in CAMERAS}
-        frames_fields = {
-            name: g.add_text(f"{name} frames shown", initial_value="", visible=False)
-            for name in CAMERAS
-        }
+            camera_line = g.add_markdown("cameras: connecting to the feeds...")
+            for name in CAMERAS:  # the page's camera worker draws into these (camerafeed)
+                g.add_html(_camera_slot(name))
         # At the top, above the feeds and folders: always in view, whatever is scrolled.
         estop = g.add_button("E-STOP (Esc)", color="red", order=self.status_line.order + 0.5)
         # The controls right under the status bar, messages and the feeds below them: at
@@ -484,9 +489,7 @@ class GroundStation:
         held_field = g.add_text("hold confirmed", initial_value="", visible=False)
         panel = ClientPanel(
             client, role, readiness, token, pad_field, estop, notice,
-            images, camera_line, frames_fields,
-            gates={name: FrameGate() for name in CAMERAS},
-            record=record, buttons=buttons, take=take, numeric=numeric,
+            camera_line, record=record, buttons=buttons, take=take, numeric=numeric,
         )  # fmt: skip
         fill.on_click(lambda _: self._fill_numeric(panel))
         go.on_click(lambda _: self._go_numeric(panel))
@@ -501,14 +504,14 @@ class GroundStation:
         held_field.on_update(lambda _: self._on_held(panel, held_field.value))
         pad_field.on_update(lambda _: self._on_pad(panel))
         key_field.on_update(lambda _: self._on_key(panel, key_field.value))
-        for name, f in frames_fields.items():
-            f.on_update(lambda _, n=name: self._on_frame_shown(panel, n))
         glue = _BROWSER_GLUE % {
             "token": token._impl.uuid,
             "pad": pad_field._impl.uuid,
             "any_key": key_field._impl.uuid,
             "estop": estop._impl.uuid,
-            "frames": json.dumps({n: f._impl.uuid for n, f in frames_fields.items()}),
+            "feed_worker": json.dumps(WORKER_JS),
+            "feed_port": self.feeds.port,
+            "client_id": client.client_id,
             "jog_keys": json.dumps(KEYBOARD_JOG),
             "hold_buttons": json.dumps({b.label: r for r, b in buttons.items() if r in HOLD}),
             "held": held_field._impl.uuid,
@@ -695,14 +698,6 @@ class GroundStation:
         key = value.rpartition("@")[0][:20]
         if key and self.lease.is_controller(panel.client.client_id):
             self.hand_back(f"key {key!r}")
-
-    def _on_frame_shown(self, panel: ClientPanel, field: str) -> None:
-        try:
-            camera, seq, latency_ms = parse_shown(panel.frames_fields[field].value)
-        except ValueError:
-            return  # a garbled report: the gate's timeout sends the next frame anyway
-        if camera == field:
-            panel.gates[camera].on_shown(seq, latency_ms, time.monotonic())
 
     # --- target ----------------------------------------------------------------------------
     def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
@@ -914,38 +909,22 @@ class GroundStation:
             p.take.visible = not ctrl
 
     def _show_cameras(self, now: float) -> None:
-        parts = []
-        panels = list(self.panels.values())
-        for name in CAMERAS:
-            stream = self.link.cameras.get(name)
-            frame = stream.latest if stream is not None else None
-            if stream is None or not isinstance(frame, msg.CameraFrame):
-                parts.append(f"{name}: no frames")
+        """Each browser's camera line: what its feed showed (frames/s and their age)."""
+        missing = [
+            f"{name}: no frames"
+            for name in CAMERAS
+            if not isinstance(getattr(self.link.cameras.get(name), "latest", None), msg.CameraFrame)
+        ]
+        for p in list(self.panels.values()):
+            gates = self.feeds.gates(p.client.client_id)
+            if gates is None:
+                p.camera_line.content = "cameras: no feed open (page connecting)"
                 continue
-            jpeg: bytes | None = None
-            for p in panels:
-                if not p.gates[name].offer(frame.seq, now):
-                    continue
-                if jpeg is None:
-                    # The tag tells the page which capture it decoded; a frame that is not a
-                    # JPEG goes as it came (and the gate's timeout paces it).
-                    try:
-                        jpeg = tag_jpeg(frame.jpeg, name, frame.seq, frame.capture_unix_s)
-                    except FrameTagError:
-                        jpeg = frame.jpeg
-                img = p.images[name]
-                # Pass the vehicle's JPEG through (viser 1.1.1 image props): no decode and
-                # re-encode on the ground, 0.2 ms instead of 1.3 ms per 640x480 frame.
-                img._format = "jpeg"
-                img._data = jpeg
-        for p in panels:
-            # One figure per camera, for what this browser shows: frames/s and their age.
             shown = []
-            for name, gate in p.gates.items():
+            for name, gate in gates.items():
                 lat = gate.latency_p50_ms()
                 age = "" if lat is None else f", {lat:.0f} ms capture→shown"
                 shown.append(f"{name} {gate.shown_rate_hz(now):.1f} fps shown{age}")
-            missing = [part for part in parts if part.endswith("no frames")]
             p.camera_line.content = "cameras: " + " · ".join(shown + missing)
 
     def _record(self, now: float, tel: msg.Telemetry) -> None:
@@ -1050,6 +1029,31 @@ class GroundStation:
 
     def _log_line(self, line: str) -> None:
         self._log.add(line, time.time())
+
+
+def _camera_slot(name: str) -> str:
+    """A camera's place in the Cameras folder: its caption and the element the page's camera
+    worker draws into."""
+    return (
+        f'<div style="font-size:13px;padding:0 10px">{name} camera</div>'
+        f'<div data-fh-camera="{name}" style="padding:0 10px 6px"></div>'
+    )
+
+
+def _feed_server(link: VehicleLink, host: str, port: int) -> CameraFeedServer:
+    """The camera feeds on ``port``, or on a free port if that one is taken."""
+
+    def newest(name: str) -> msg.CameraFrame | None:
+        stream = link.cameras.get(name)
+        frame = None if stream is None else stream.latest
+        return frame if isinstance(frame, msg.CameraFrame) else None
+
+    try:
+        return CameraFeedServer(newest, CAMERAS, host=host, port=port)
+    except OSError as e:
+        feeds = CameraFeedServer(newest, CAMERAS, host=host, port=0)
+        _log.warning("camera feeds: port %d is taken (%s), on %d instead", port, e, feeds.port)
+        return feeds
 
 
 def _add_plot(gui: viser.GuiApi, key: str) -> viser.GuiUplotHandle:
