@@ -38,12 +38,6 @@ pytestmark = [
     pytest.mark.skipif(
         shutil.which(CHROMIUM) is None, reason=f"{CHROMIUM} missing (apt-get install chromium)"
     ),
-    # Not yet a gate (issue 12): it has not passed 5 runs in a row here. The target-stale
-    # HOLDs it was first marked for are fixed (onboard's Zenoh acceptor thread ran at normal
-    # priority); the runs since failed on the time limit with the browser niced, once on the
-    # target running ~2 m away after Track, and twice on no LAND after the Land hold (causes
-    # not found). Remove this mark once it passes 5 runs in a row.
-    pytest.mark.xfail(reason="not yet 5 passes in a row (issue 12)", strict=False),
 ]
 
 
