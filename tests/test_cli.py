@@ -134,7 +134,7 @@ def test_bench_recording_prints_a_table_and_writes_json(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "| onboard_period_ms_p50" in r.stdout
     figures = json.loads(out.read_text())
-    assert figures["episodes"] >= 1 and figures["encoder_dropped_frames"] == 0
+    assert figures["episodes"] >= 1 and figures["camera_frames_missing"] == 0
     # At most one row per 50 Hz slot of the run (keeping episodes takes some of it).
     assert 0 < figures["frames"] <= figures["frames_expected_at_50hz"] + 5
     assert figures["mb_per_minute"] > 0

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from flyinghand.groundstation.dataset.check import check_dataset, dataset_info
+from flyinghand.groundstation.dataset.check import camera_frames, check_dataset, dataset_info
 from flyinghand.groundstation.dataset.layout import (
     DatasetError,
     VectorFeature,
@@ -127,6 +127,7 @@ def test_reopen_refuses_other_features(tmp_path):
 def test_check_names_each_inconsistency(tmp_path):
     record(tmp_path, 0, 20)
     record(tmp_path, 1, 20, writer=DatasetWriter(tmp_path, fps=50, vectors=VECS, videos=CAMS))
+    assert camera_frames(tmp_path) == {c.key: (40, 40) for c in CAMS}  # every frame decodes
     # A video cut short, and a data file with a row missing.
     v = video_path(tmp_path, CAMS[1].key, 0)
     v.write_bytes(v.read_bytes()[: len(v.read_bytes()) // 3])
@@ -137,7 +138,10 @@ def test_check_names_each_inconsistency(tmp_path):
         p.startswith("videos/observation.images.ee/chunk-000/file-000.mp4") for p in problems
     )
     assert any("file-001.parquet: 19 rows, episode 1 has length 20" in p for p in problems)
+    rows, held = camera_frames(tmp_path)[CAMS[1].key]
+    assert rows == 40 and held < 40  # the cut video's frames are missing, counted
     os.remove(video_path(tmp_path, CAMS[0].key, 1))
+    assert camera_frames(tmp_path)[CAMS[0].key] == (40, 20)  # a missing file holds none
     assert any(
         "missing (episode 1, camera observation.images.base)" in p for p in check_dataset(tmp_path)
     )
@@ -216,3 +220,4 @@ def test_check_catches_a_truncated_jpeg(tmp_path):
     pq.write_table(t.set_column(col, CAMS[1].key, pa.array(blobs, IMAGE_TYPE)), path)
     (problem,) = check_dataset(tmp_path)
     assert "observation.images.ee row 4 is not a whole JPEG (1 such rows)" in problem
+    assert camera_frames(tmp_path) == {CAMS[0].key: (10, 10), CAMS[1].key: (10, 9)}

@@ -45,7 +45,7 @@ def _own_cpu_s(proc: psutil.Process) -> float:
 
 
 def run_bench_recording(args: argparse.Namespace) -> int:
-    from flyinghand.groundstation.dataset.check import check_dataset, dataset_info
+    from flyinghand.groundstation.dataset.check import camera_frames, check_dataset, dataset_info
     from flyinghand.groundstation.link import VehicleLink
     from flyinghand.groundstation.recorder import Command, EpisodeRecording
     from flyinghand.shared import messages as msg
@@ -145,12 +145,11 @@ def run_bench_recording(args: argparse.Namespace) -> int:
         wall = cpu1[2] - cpu0[2]
         problems = check_dataset(out)
         info = dataset_info(out)
+        held = camera_frames(out)
     finally:
         stop.set()
         link.close()
         processes.close()
-    if problems:
-        raise RuntimeError("the recorded dataset is inconsistent:\n" + "\n".join(problems))
     expected = wall * 50
     figures = {
         "images": args.images,
@@ -162,7 +161,8 @@ def run_bench_recording(args: argparse.Namespace) -> int:
         "slots_in_episodes": rec.slots,
         "frames_missing_in_episodes": rec.slots - info["frames"],
         "late_samples": rec.late_samples,
-        "encoder_dropped_frames": 0,  # a drop fails keep() and the check above
+        # Counted in the files (decoded video frames, or whole JPEG rows), not assumed.
+        "camera_frames_missing": sum(rows - n for rows, n in held.values()),
         **percentiles(periods, "onboard_period", "ms"),
         "onboard_overruns_during_recording": (overruns[-1] - overruns[0]) if overruns else 0,
         "failsafe_holds": len({round(t) for t in holds}),
@@ -173,5 +173,7 @@ def run_bench_recording(args: argparse.Namespace) -> int:
         **percentiles(keep_s, "keep_episode", "s"),
     }
     report(f"recording ({args.images})", figures, args.json)
+    if problems:  # after the table: its figures say how much is wrong
+        raise RuntimeError("the recorded dataset is inconsistent:\n" + "\n".join(problems))
     print(f"\ndataset: {out}")
     return 0

@@ -54,6 +54,36 @@ def dataset_info(root: str | Path) -> dict:
     }
 
 
+def camera_frames(root: str | Path) -> dict[str, tuple[int, int]]:
+    """Per camera, over every episode: (data rows, frames the dataset holds for them) — video
+    frames that decode, or rows holding a whole JPEG. A camera's missing frames are the
+    difference (a file that does not decode holds none)."""
+    root = Path(root)
+    info = read_info(root)
+    kinds = {k: f["dtype"] for k, f in info["features"].items() if f["dtype"] in ("video", "image")}
+    out = dict.fromkeys(kinds, (0, 0))
+    for ep in _episodes(root):
+        idx, n = ep["episode_index"], ep["length"]
+        for key, kind in kinds.items():
+            rows, held = out[key]
+            out[key] = (rows + n, held + _frames_held(root, key, kind, idx))
+    return out
+
+
+def _frames_held(root: Path, key: str, kind: str, idx: int) -> int:
+    try:
+        if kind == "video":
+            return count_frames(video_path(root, key, idx))[0]
+        blobs = pq.read_table(data_path(root, idx), columns=[key]).column(key).to_pylist()
+    except Exception:  # missing or unreadable: check_dataset names the file and the error
+        return 0
+    return sum(1 for v in blobs if v and _whole_jpeg(v["bytes"]))
+
+
+def _whole_jpeg(b: bytes | None) -> bool:
+    return bool(b) and b[:2] == b"\xff\xd8" and b[-2:] == b"\xff\xd9"
+
+
 def check_dataset(root: str | Path) -> list[str]:
     """Every inconsistency found, one line each (empty: the dataset is sound)."""
     root = Path(root)
@@ -133,7 +163,7 @@ def _check_images(t, name: Path, key: str, shape: list[int]) -> list[str]:
     if key not in t.column_names:
         return [f"{name}: no {key} column"]
     blobs = [None if v is None else v["bytes"] for v in t.column(key).to_pylist()]
-    bad = [i for i, b in enumerate(blobs) if not b or b[:2] != b"\xff\xd8" or b[-2:] != b"\xff\xd9"]
+    bad = [i for i, b in enumerate(blobs) if not _whole_jpeg(b)]
     if bad:
         return [f"{name}: {key} row {bad[0]} is not a whole JPEG ({len(bad)} such rows)"]
     first = cv2.imdecode(np.frombuffer(blobs[0], np.uint8), cv2.IMREAD_COLOR)
