@@ -8,6 +8,7 @@ import sys
 from flyinghand.groundstation.autopilot.errors import PolicyError
 from flyinghand.groundstation.dataset.layout import DatasetError
 from flyinghand.groundstation.teleop import HostPadError
+from flyinghand.onboard.controllers import EXPERIMENT_I
 from flyinghand.shared.transport import TransportConfigError
 from flyinghand.shared.vehicle import VehicleParamsError
 
@@ -185,7 +186,7 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--controllers",
         nargs="+",
-        choices=["full", "wo_l1", "wo_mpc", "slow_arm"],
+        choices=list(EXPERIMENT_I),
         help="subset of controllers (default: all)",
     )
     recb = bench_sub.add_parser(

@@ -24,6 +24,7 @@ from flyinghand.groundstation.dataset.writer import DatasetWriter
 from flyinghand.groundstation.episode import EpisodeResult, run_episode
 from flyinghand.groundstation.pilots import scripted_pilot
 from flyinghand.groundstation.recorder import FPS, SOLVER_OK, VECTORS, camera_features, frame_values
+from flyinghand.onboard.controllers import ControllerName
 from flyinghand.onboard.twin.tasks import make_task
 from flyinghand.shared.benchreport import report
 from flyinghand.shared.vehicle import VehicleParams, load_vehicle_params
@@ -61,11 +62,11 @@ def record_demo(
     task_name: str,
     seed: int,
     *,
-    controller: str = "full",
+    controller: ControllerName = "mpc",
     keep_failures: bool = False,
 ) -> tuple[EpisodeResult, int | None]:
     """One scripted episode into ``writer``; returns its result and index (None: discarded)."""
-    from flyinghand.onboard.bench.flight import make_controller
+    from flyinghand.onboard.controllers import make_controller
 
     task = make_task(task_name, seed)
     ep = writer.start_episode(task.description)
@@ -90,7 +91,7 @@ def record_demo(
             params,
             task,
             scripted_pilot(task, seed),
-            make_controller(controller, params),  # type: ignore[arg-type]
+            make_controller(controller, params),
             seed=seed,
             cameras=True,
             on_frame=on_frame,
@@ -111,7 +112,7 @@ def generate_demos(
     out: str | Path,
     *,
     seed: int = 0,
-    controller: str = "full",
+    controller: ControllerName = "mpc",
     keep_failures: bool = False,
     progress: bool = True,
     image_format: ImageFormat = "video",
@@ -192,13 +193,13 @@ def run_bench_demos(args: argparse.Namespace) -> int:
 
 
 def _fly_scripted(job: tuple[str, int]) -> EpisodeResult:
-    from flyinghand.onboard.bench.flight import make_controller
+    from flyinghand.onboard.controllers import make_controller
 
     name, seed = job
     params = load_vehicle_params()
     task = make_task(name, seed)
     return run_episode(
-        params, task, scripted_pilot(task, seed), make_controller("full", params), seed=seed
+        params, task, scripted_pilot(task, seed), make_controller("mpc", params), seed=seed
     )
 
 

@@ -7,9 +7,8 @@ import logging
 import signal
 from pathlib import Path
 
-from flyinghand.onboard.baseline import BaselineController
 from flyinghand.onboard.clock import make_clock
-from flyinghand.onboard.controller import Controller
+from flyinghand.onboard.controllers import CONTROLLERS, make_base_controller, make_controller
 from flyinghand.onboard.service import OnboardService
 from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 from flyinghand.shared.keys import Keys
@@ -90,7 +89,7 @@ def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realti
     )
     p.add_argument(
         "--controller",
-        choices=["mpc", "mpc-no-l1", "baseline"],
+        choices=CONTROLLERS,
         default="mpc",
         help="mpc: whole-body MPC with L1 adaptation (default); mpc-no-l1; baseline: cascaded "
         "PID + arm IK (the paper's w/o MPC)",
@@ -104,16 +103,6 @@ def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realti
         default=DEFAULT_RT_PRIORITY,
         help="SCHED_FIFO priority of the control loop in realtime (1-99; 0: normal scheduling)",
     )
-
-
-def make_onboard_controller(name: str, params: VehicleParams) -> Controller:
-    if name == "baseline":
-        return BaselineController(params)
-    from flyinghand.onboard.l1 import L1Adaptation, L1Controller
-    from flyinghand.onboard.mpc.controller import MPCController
-
-    mpc = MPCController(params)  # compiles the C code on first use (cached)
-    return mpc if name == "mpc-no-l1" else L1Controller(mpc, L1Adaptation(params))
 
 
 def build_service(args: argparse.Namespace, params: VehicleParams | None = None) -> OnboardService:
@@ -135,9 +124,8 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
             camera_niceness=args.camera_nice,
         ),
     )
-    controller = make_onboard_controller(args.controller, params)
-    # Take-off, hover and landing are base-centric: the cascaded PID flies them.
-    base_controller = None if args.controller == "baseline" else BaselineController(params)
+    controller = make_controller(args.controller, params)
+    base_controller = make_base_controller(args.controller, params)
     transport = TransportConfig(
         listen=tuple(args.listen or [DEFAULT_ENDPOINT]), connect=tuple(args.connect)
     )

@@ -171,7 +171,7 @@ def test_take_off_track_and_land_from_the_ground(params):
 
 def test_default_stack_takes_off_tracks_with_the_mpc_and_lands(params):
     """The CLI's stack: MPC + L1 tracks, the cascaded PID takes off, hovers and lands."""
-    from flyinghand.onboard.app import make_onboard_controller
+    from flyinghand.onboard.controllers import make_controller
 
     clock = LockstepClock(0.01)
     twin = TwinBackend(params, clock, TwinConfig(start="ground", cameras=False))
@@ -179,7 +179,7 @@ def test_default_stack_takes_off_tracks_with_the_mpc_and_lands(params):
         params,
         twin,
         clock,
-        make_onboard_controller("mpc", params),
+        make_controller("mpc", params),
         base_controller=BaselineController(params),
     )
     svc.start()

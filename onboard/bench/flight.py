@@ -7,17 +7,12 @@ allocation, twin.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
-from flyinghand.onboard.baseline import BaselineController
 from flyinghand.onboard.clock import LockstepClock
 from flyinghand.onboard.controller import Controller
-from flyinghand.onboard.l1 import L1Adaptation, L1Config, L1Controller
-from flyinghand.onboard.mpc.config import MPCConfig
 from flyinghand.onboard.service import OnboardService, TickRecord
 from flyinghand.onboard.twin.disturbances import DisturbanceConfig
 from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
@@ -25,36 +20,6 @@ from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import Array
 from flyinghand.shared.vehicle import VehicleParams
-
-ControllerName = Literal["full", "wo_l1", "wo_mpc", "slow_arm"]
-CONTROLLERS: tuple[ControllerName, ...] = ("full", "wo_l1", "wo_mpc", "slow_arm")
-
-
-def make_controller(
-    name: ControllerName,
-    params: VehicleParams,
-    *,
-    l1: L1Config = L1Config(),
-    mpc: MPCConfig | None = None,
-) -> Controller:
-    """The four controllers of Experiment I; slow_arm multiplies the arm input cost by 5."""
-    from flyinghand.onboard.mpc.controller import MPCController
-
-    mpc = mpc or MPCConfig()
-    if name == "wo_mpc":
-        return BaselineController(params)
-    if name == "wo_l1":
-        return MPCController(params, mpc)
-    if name == "full":
-        return L1Controller(MPCController(params, mpc), L1Adaptation(params, l1))
-    if name == "slow_arm":
-        w = mpc.weights
-        slow = dataclasses.replace(
-            mpc, weights=dataclasses.replace(w, Q_theta_cmd=5 * w.Q_theta_cmd)
-        )
-        return L1Controller(MPCController(params, slow), L1Adaptation(params, l1))
-    raise ValueError(f"controller {name!r} must be one of {CONTROLLERS}")
-
 
 Trajectory = Callable[[float], Array]
 

@@ -8,7 +8,8 @@ import gc
 import os
 
 import numpy as np
-from flyinghand.onboard.bench.flight import TRAJECTORIES, fly, make_controller
+from flyinghand.onboard.bench.flight import TRAJECTORIES, fly
+from flyinghand.onboard.controllers import make_controller
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.vehicle import load_vehicle_params
 
@@ -20,7 +21,7 @@ def run_bench_mpc(args: argparse.Namespace) -> int:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
     params = load_vehicle_params()
-    controller = make_controller("full", params)
+    controller = make_controller("mpc", params)
     ticks: list[float] = []
     lin: list[float] = []
     qp: list[float] = []

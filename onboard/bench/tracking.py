@@ -16,7 +16,8 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from flyinghand.onboard.bench.flight import CONTROLLERS, TRAJECTORIES, fly, make_controller
+from flyinghand.onboard.bench.flight import TRAJECTORIES, fly
+from flyinghand.onboard.controllers import EXPERIMENT_I, make_controller
 from flyinghand.shared.vehicle import load_vehicle_params
 
 PAPER_CM = {  # Table "tracking" of the paper, hardware, mean over 3 repeats
@@ -38,7 +39,7 @@ def _run(job: tuple[str, str, int, float]) -> dict:
     t0 = time.perf_counter()
     f = fly(
         params,
-        make_controller(controller, params),
+        make_controller(EXPERIMENT_I[controller], params),  # the paper's labels
         TRAJECTORIES[trajectory],
         seconds=seconds,
         seed=seed,
@@ -101,7 +102,7 @@ def acceptance(table: dict[str, dict[str, tuple[float, float]]]) -> dict[str, bo
 
 def run_bench_tracking(args: argparse.Namespace) -> int:
     seeds = list(range(args.seeds))
-    controllers = args.controllers or list(CONTROLLERS)
+    controllers = args.controllers or list(EXPERIMENT_I)
     jobs = [(c, t, s, args.seconds) for t in TRAJECTORIES for c in controllers for s in seeds]
     workers = args.workers or min(len(os.sched_getaffinity(0)), len(jobs))
     t0 = time.perf_counter()

@@ -8,9 +8,9 @@ import time
 
 import mujoco
 import numpy as np
-from flyinghand.onboard.app import DEFAULT_RT_PRIORITY, make_onboard_controller
-from flyinghand.onboard.baseline import BaselineController
+from flyinghand.onboard.app import DEFAULT_RT_PRIORITY
 from flyinghand.onboard.clock import RealtimeClock
+from flyinghand.onboard.controllers import make_base_controller, make_controller
 from flyinghand.onboard.service import OnboardService, TickRecord
 from flyinghand.onboard.twin.cameras import CameraRig
 from flyinghand.onboard.twin.plant import Plant
@@ -76,8 +76,8 @@ def _loop(params, seconds: float) -> dict[str, float]:
         params,
         backend,
         clock,
-        make_onboard_controller("mpc", params),
-        base_controller=BaselineController(params),
+        make_controller("mpc", params),
+        base_controller=make_base_controller("mpc", params),
         session=session,
         initial_mode=Mode.HOVER,
         publisher_priority=DEFAULT_RT_PRIORITY - 1,  # as `flyinghand onboard` runs them
