@@ -17,7 +17,7 @@ import numpy as np
 from flyinghand.groundstation.pilots.base import Command, Observation, Pilot
 from flyinghand.onboard.backend import CameraImage
 from flyinghand.onboard.clock import LockstepClock
-from flyinghand.onboard.controllers import FlightStack
+from flyinghand.onboard.controller import Controller
 from flyinghand.onboard.service import OnboardService, TickRecord, state_message
 from flyinghand.onboard.twin.disturbances import DisturbanceConfig
 from flyinghand.onboard.twin.tasks import Task
@@ -62,7 +62,7 @@ def run_episode(
     params: VehicleParams,
     task: Task,
     pilot: Pilot,
-    stack: FlightStack,
+    controller: Controller,
     *,
     seed: int,
     cameras: bool = False,
@@ -86,14 +86,7 @@ def run_episode(
             disturbances=DisturbanceConfig() if disturbances is None else disturbances,
         ),
     )
-    service = OnboardService(
-        params,
-        twin,
-        clock,
-        stack.controller,
-        initial_mode=Mode.HOVER,
-        base_controller=stack.base_controller,
-    )
+    service = OnboardService(params, twin, clock, controller, initial_mode=Mode.HOVER)
     service.start()
     task = twin.task  # the twin's own draw (the same seed: the same layout)
     assert task is not None and twin.plant is not None

@@ -8,7 +8,7 @@ import signal
 from pathlib import Path
 
 from flyinghand.onboard.clock import make_clock
-from flyinghand.onboard.controllers import CONTROLLERS, make_stack
+from flyinghand.onboard.controllers import CONTROLLERS, make_base_controller, make_controller
 from flyinghand.onboard.service import OnboardService
 from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 from flyinghand.shared.keys import Keys
@@ -124,7 +124,8 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
             camera_niceness=args.camera_nice,
         ),
     )
-    stack = make_stack(args.controller, params)
+    controller = make_controller(args.controller, params)
+    base_controller = make_base_controller(args.controller, params)
     transport = TransportConfig(
         listen=tuple(args.listen or [DEFAULT_ENDPOINT]), connect=tuple(args.connect)
     )
@@ -133,11 +134,11 @@ def build_service(args: argparse.Namespace, params: VehicleParams | None = None)
         params,
         backend,
         clock,
-        stack.controller,
+        controller,
         keys=Keys(args.vehicle_id),
         session=session,
         initial_mode=Mode.HOVER if args.start == "hover" or args.scene else Mode.DISARMED,
-        base_controller=stack.base_controller,
+        base_controller=base_controller,
         # Just below the loop: never preempts it, never left holding the interpreter lock
         # behind the twin's renderers.
         publisher_priority=max(0, args.rt_priority - 1) if args.clock == "realtime" else 0,

@@ -10,7 +10,6 @@ the paper's Experiment I calls the same stacks full / w/o L1 / w/o MPC / slow-ar
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from typing import Literal, get_args
 
 from flyinghand.onboard.baseline import BaselineController
@@ -62,41 +61,3 @@ def make_base_controller(name: ControllerName, params: VehicleParams) -> Control
     """Stack ``name``'s take-off/hover/landing controller: the cascaded PID (base-centric
     phases), None where the stack's own controller is that PID already."""
     return None if name == "baseline" else BaselineController(params)
-
-
-@dataclass(frozen=True)
-class FlightStack:
-    """What flies the vehicle: ``controller`` tracks EE targets (TRACKING, HOLD),
-    ``base_controller`` flies take-off, hover and landing (None: ``controller`` does)."""
-
-    name: ControllerName
-    controller: Controller
-    base_controller: Controller | None
-
-    def describe(self) -> tuple[str, ...]:
-        """The stack's parts and their settings, comparable between two builds."""
-        return (self.name, _describe(self.controller), _describe(self.base_controller))
-
-
-def make_stack(
-    name: ControllerName,
-    params: VehicleParams,
-    *,
-    l1: L1Config | None = None,
-    mpc: MPCConfig | None = None,
-) -> FlightStack:
-    """Stack ``name``, as `flyinghand onboard --controller NAME` flies it."""
-    return FlightStack(
-        name, make_controller(name, params, l1=l1, mpc=mpc), make_base_controller(name, params)
-    )
-
-
-def _describe(c: object) -> str:
-    if c is None:
-        return "-"
-    parts = [type(c).__name__]
-    for attr in ("inner", "l1", "config"):  # a wrapper's parts, each one's settings
-        v = getattr(c, attr, None)
-        if v is not None:
-            parts.append(f"{attr}={repr(v) if attr == 'config' else _describe(v)}")
-    return f"{parts[0]}({', '.join(parts[1:])})"

@@ -47,7 +47,7 @@ def evaluate(
     ensemble: float | None = None,
     progress: bool = True,
 ) -> list[EpisodeResult]:
-    from flyinghand.onboard.controllers import make_stack
+    from flyinghand.onboard.controllers import make_controller
     from tqdm import tqdm
 
     make_task(task_name, seed)  # an unknown task fails before anything runs
@@ -77,7 +77,7 @@ def evaluate(
                 params,
                 make_task(task_name, s),
                 ACTPilot(policy, execute=execute, ensemble=ensemble),
-                make_stack("mpc", params),
+                make_controller("mpc", params),
                 seed=s,
                 cameras=True,
                 on_frame=on_frame,

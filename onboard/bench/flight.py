@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from flyinghand.onboard.clock import LockstepClock
-from flyinghand.onboard.controllers import FlightStack
+from flyinghand.onboard.controller import Controller
 from flyinghand.onboard.service import OnboardService, TickRecord
 from flyinghand.onboard.twin.disturbances import DisturbanceConfig
 from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
@@ -61,7 +61,7 @@ class Flight:
 
 def fly(
     params: VehicleParams,
-    stack: FlightStack,
+    controller: Controller,
     trajectory: Trajectory,
     *,
     seconds: float,
@@ -82,14 +82,7 @@ def fly(
             disturbances=DisturbanceConfig() if disturbances is None else disturbances,
         ),
     )
-    service = OnboardService(
-        params,
-        twin,
-        clock,
-        stack.controller,
-        initial_mode=Mode.HOVER,
-        base_controller=stack.base_controller,
-    )
+    service = OnboardService(params, twin, clock, controller, initial_mode=Mode.HOVER)
     service.start()
     flight = Flight()
     seq = 0

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 from flyinghand.onboard.app import DEFAULT_RT_PRIORITY
 from flyinghand.onboard.clock import RealtimeClock
-from flyinghand.onboard.controllers import make_stack
+from flyinghand.onboard.controllers import make_base_controller, make_controller
 from flyinghand.onboard.service import OnboardService, TickRecord
 from flyinghand.onboard.twin.cameras import CameraRig
 from flyinghand.onboard.twin.plant import Plant
@@ -72,13 +72,12 @@ def _loop(params, seconds: float) -> dict[str, float]:
     backend = TwinBackend(params, clock, TwinConfig(start="hover", threaded_cameras=True))
     session = open_session(TransportConfig(listen=("tcp/127.0.0.1:0",)))
     # The default stack, tracking: MPC + L1 flies, the baseline waits for HOVER/LAND.
-    stack = make_stack("mpc", params)
     service = OnboardService(
         params,
         backend,
         clock,
-        stack.controller,
-        base_controller=stack.base_controller,
+        make_controller("mpc", params),
+        base_controller=make_base_controller("mpc", params),
         session=session,
         initial_mode=Mode.HOVER,
         publisher_priority=DEFAULT_RT_PRIORITY - 1,  # as `flyinghand onboard` runs them
