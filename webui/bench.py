@@ -135,7 +135,7 @@ def _gizmo_latency(
 
 
 def _camera_figures(page, link, seconds: float) -> dict[str, float]:
-    """Frames the page decoded (the station's page script records each, with its tag) over
+    """Frames the page drew (its camera worker records each, by its tag) over
     ``seconds``, against the frames that reached the ground station meanwhile."""
     n0 = page.evaluate("() => window.__fhFrames.length")
     arrived0 = {cam: link.cameras[cam].count for cam in CAMERAS}

@@ -24,7 +24,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from urllib.parse import parse_qs, urlsplit
 
 from flyinghand.groundstation.framegate import FrameGate, parse_shown
@@ -53,7 +53,6 @@ class Viewer:
     client_id: int
     gates: dict[str, FrameGate]
     bad_acks: int = 0
-    connected_at: float = field(default_factory=time.monotonic)
 
 
 FrameSource = Callable[[str], "msg.CameraFrame | None"]
@@ -104,12 +103,10 @@ class CameraFeedServer:
 
     # --- one browser -------------------------------------------------------------------
     def _check_request(self, conn: ServerConnection, request: Request) -> Response | None:
-        url = urlsplit(request.path)
-        if url.path != PATH:
-            return conn.respond(404, f"no feed at {url.path!r}: camera feeds are at {PATH}\n")
-        try:
-            int(parse_qs(url.query)["client"][0])
-        except (KeyError, ValueError):
+        path = urlsplit(request.path).path
+        if path != PATH:
+            return conn.respond(404, f"no feed at {path!r}: camera feeds are at {PATH}\n")
+        if _client_id(request.path) is None:
             return conn.respond(400, "a camera feed needs ?client=<viser client id>\n")
         if len(self.viewers) >= MAX_VIEWERS:
             return conn.respond(503, f"{MAX_VIEWERS} browsers are watching the feeds already\n")
@@ -117,7 +114,8 @@ class CameraFeedServer:
 
     def _handle(self, conn: ServerConnection) -> None:
         assert conn.request is not None
-        client_id = int(parse_qs(urlsplit(conn.request.path).query)["client"][0])
+        client_id = _client_id(conn.request.path)
+        assert client_id is not None  # _check_request refused the request otherwise
         viewer = Viewer(client_id, {name: FrameGate() for name in self.cameras})
         with self._lock:
             self.viewers[client_id] = viewer
@@ -164,6 +162,14 @@ class CameraFeedServer:
                     viewer.bad_acks += 1  # a confused page gets fewer frames, nothing worse
                     continue
                 gate.on_shown(seq, latency_ms, time.monotonic())
+
+
+def _client_id(path: str) -> int | None:
+    """The viser client id a feed request names (None: none, or not a number)."""
+    try:
+        return int(parse_qs(urlsplit(path).query)["client"][0])
+    except (KeyError, ValueError):
+        return None
 
 
 def _tagged(frame: msg.CameraFrame, name: str) -> bytes:

@@ -910,11 +910,7 @@ class GroundStation:
 
     def _show_cameras(self, now: float) -> None:
         """Each browser's camera line: what its feed showed (frames/s and their age)."""
-        missing = [
-            f"{name}: no frames"
-            for name in CAMERAS
-            if not isinstance(getattr(self.link.cameras.get(name), "latest", None), msg.CameraFrame)
-        ]
+        missing = [f"{name}: no frames" for name in CAMERAS if self.feeds.newest(name) is None]
         for p in list(self.panels.values()):
             gates = self.feeds.gates(p.client.client_id)
             if gates is None:
