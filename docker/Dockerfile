@@ -9,7 +9,7 @@ COPY shared shared
 COPY onboard onboard
 COPY groundstation groundstation
 COPY webui webui
-RUN pip install --no-cache-dir .
+RUN pip install --no-cache-dir '.[autopilot]'
 ENV MUJOCO_GL=egl
 ENTRYPOINT ["flyinghand"]
 CMD ["sim", "--listen", "tcp/0.0.0.0:7447"]

@@ -5,8 +5,8 @@
 services:
   onboard:
     build: { context: .., dockerfile: docker/Dockerfile }
-    command: ["onboard", "--backend", "twin", "--clock", "realtime",
-              "--listen", "tcp/0.0.0.0:7447"]
+    entrypoint: ["flyinghand-onboard"]
+    command: ["--backend", "twin", "--clock", "realtime", "--listen", "tcp/0.0.0.0:7447"]
     ports: ["127.0.0.1:7447:7447"]
     healthcheck:
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]

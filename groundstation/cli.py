@@ -1,14 +1,17 @@
-"""``flyinghand``: the one command-line entry point."""
+"""``flyinghand``: the ground station's commands (the vehicle's is ``flyinghand-onboard``,
+``onboard/cli.py``)."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
 from flyinghand.groundstation.autopilot.errors import PolicyError
 from flyinghand.groundstation.dataset.layout import DatasetError
 from flyinghand.groundstation.teleop import HostPadError
 from flyinghand.onboard.controllers import EXPERIMENT_I
+from flyinghand.shared.extras import MissingExtra, require
 from flyinghand.shared.transport import TransportConfigError
 from flyinghand.shared.vehicle import VehicleParamsError
 
@@ -22,13 +25,6 @@ def _parser() -> argparse.ArgumentParser:
         description=("End-effector-centric teleoperation and control for aerial manipulators."),
     )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    onboard = sub.add_parser(
-        "onboard",
-        help="run the onboard service (100 Hz control loop)",
-        description="Run the onboard service on a backend.",
-    )
-    add_onboard_args(onboard)
 
     sim = sub.add_parser(
         "sim",
@@ -320,81 +316,38 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+COMMANDS: dict[str, tuple[str, str | None]] = {
+    "sim": ("flyinghand.webui.app:run_sim", None),
+    "ground": ("flyinghand.webui.app:run_ground", None),
+    "dataset": ("flyinghand.groundstation.dataset.cli:run_dataset", None),
+    "demos": ("flyinghand.groundstation.demos:run_demos", None),
+    "replay": ("flyinghand.groundstation.replay:run_replay", None),
+    "train": ("flyinghand.groundstation.autopilot.train:run_train", "autopilot"),
+    "eval": ("flyinghand.groundstation.autopilot.evaluate:run_eval", "autopilot"),
+    "bench policy": ("flyinghand.groundstation.autopilot.bench:run_bench_policy", "autopilot"),
+    "bench pilots": ("flyinghand.groundstation.demos:run_bench_pilots", None),
+    "bench demos": ("flyinghand.groundstation.demos:run_bench_demos", None),
+    "bench twin": ("flyinghand.onboard.bench.twin:run_bench_twin", None),
+    "bench tracking": ("flyinghand.onboard.bench.tracking:run_bench_tracking", "bench"),
+    "bench recording": ("flyinghand.groundstation.dataset.bench:run_bench_recording", None),
+    "bench link": ("flyinghand.onboard.bench.link:run_bench_link", None),
+    "bench stream": ("flyinghand.webui.streambench:run_bench_stream", "bench"),
+    "bench latency": ("flyinghand.webui.bench:run_bench_latency", "bench"),
+    "bench mpc": ("flyinghand.onboard.bench.mpc:run_bench_mpc", None),
+}
+"""Command -> the function that runs it (imported only when asked for) and the optional extra it
+needs (``shared/extras.py``)."""
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    name = args.command if args.command != "bench" else f"bench {args.bench}"
+    target, extra = COMMANDS[name]
     try:
-        if args.command == "onboard":
-            from flyinghand.onboard.app import run_onboard
-
-            return run_onboard(args)
-        if args.command == "sim":
-            from flyinghand.webui.app import run_sim
-
-            return run_sim(args)
-        if args.command == "ground":
-            from flyinghand.webui.app import run_ground
-
-            return run_ground(args)
-        if args.command == "dataset":
-            from flyinghand.groundstation.dataset.cli import run_dataset
-
-            return run_dataset(args)
-        if args.command == "demos":
-            from flyinghand.groundstation.demos import run_demos
-
-            return run_demos(args)
-        if args.command == "replay":
-            from flyinghand.groundstation.replay import run_replay
-
-            return run_replay(args)
-        if args.command == "train":
-            from flyinghand.groundstation.autopilot.train import run_train
-
-            return run_train(args)
-        if args.command == "eval":
-            from flyinghand.groundstation.autopilot.evaluate import run_eval
-
-            return run_eval(args)
-        if args.command == "bench" and args.bench == "policy":
-            from flyinghand.groundstation.autopilot.bench import run_bench_policy
-
-            return run_bench_policy(args)
-        if args.command == "bench" and args.bench == "pilots":
-            from flyinghand.groundstation.demos import run_bench_pilots
-
-            return run_bench_pilots(args)
-        if args.command == "bench" and args.bench == "demos":
-            from flyinghand.groundstation.demos import run_bench_demos
-
-            return run_bench_demos(args)
-        if args.command == "bench" and args.bench == "twin":
-            from flyinghand.onboard.bench.twin import run_bench_twin
-
-            return run_bench_twin(args)
-        if args.command == "bench" and args.bench == "tracking":
-            from flyinghand.onboard.bench.tracking import run_bench_tracking
-
-            return run_bench_tracking(args)
-        if args.command == "bench" and args.bench == "recording":
-            from flyinghand.groundstation.dataset.bench import run_bench_recording
-
-            return run_bench_recording(args)
-        if args.command == "bench" and args.bench == "link":
-            from flyinghand.onboard.bench.link import run_bench_link
-
-            return run_bench_link(args)
-        if args.command == "bench" and args.bench == "stream":
-            from flyinghand.webui.streambench import run_bench_stream
-
-            return run_bench_stream(args)
-        if args.command == "bench" and args.bench == "latency":
-            from flyinghand.webui.bench import run_bench_latency
-
-            return run_bench_latency(args)
-        if args.command == "bench" and args.bench == "mpc":
-            from flyinghand.onboard.bench.mpc import run_bench_mpc
-
-            return run_bench_mpc(args)
+        if extra is not None:
+            require(extra, f"flyinghand {name}")
+        module, func = target.split(":")
+        return importlib.import_module(module).__dict__[func](args)
     except (
         VehicleParamsError,
         TransportConfigError,
@@ -402,10 +355,10 @@ def main(argv: list[str] | None = None) -> int:
         DatasetError,
         PolicyError,
         FileExistsError,
+        MissingExtra,
     ) as exc:
         print(f"flyinghand: error: {exc}", file=sys.stderr)
         return 2
-    raise AssertionError(f"unhandled command {args.command}")
 
 
 if __name__ == "__main__":

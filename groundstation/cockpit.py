@@ -8,8 +8,9 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from flyinghand.onboard.safety import AIRBORNE_M, SafetyConfig, check_transition
+from flyinghand.onboard.safety import AIRBORNE_M, check_transition
 from flyinghand.shared import messages as msg
+from flyinghand.shared.limits import Limits
 from flyinghand.shared.messages import Mode
 
 MODE_BUTTONS = ("arm", "track", "hold", "land", "disarm", "reset")
@@ -61,7 +62,7 @@ def possible_requests(
     state_age_s: float | None,
     *,
     is_controller: bool,
-    safety: SafetyConfig,
+    safety: Limits,
     gear_height: float,
 ) -> frozenset[str]:
     """The mode buttons that would be accepted now, by onboard's own transition rules: a

@@ -66,7 +66,6 @@ def record_demo(
     keep_failures: bool = False,
 ) -> tuple[EpisodeResult, int | None]:
     """One scripted episode into ``writer``; returns its result and index (None: discarded)."""
-    from flyinghand.onboard.controllers import make_controller
 
     task = make_task(task_name, seed)
     ep = writer.start_episode(task.description)
@@ -91,7 +90,7 @@ def record_demo(
             params,
             task,
             scripted_pilot(task, seed),
-            make_controller(controller, params),
+            controller,
             seed=seed,
             cameras=True,
             on_frame=on_frame,
@@ -193,14 +192,11 @@ def run_bench_demos(args: argparse.Namespace) -> int:
 
 
 def _fly_scripted(job: tuple[str, int]) -> EpisodeResult:
-    from flyinghand.onboard.controllers import make_controller
 
     name, seed = job
     params = load_vehicle_params()
     task = make_task(name, seed)
-    return run_episode(
-        params, task, scripted_pilot(task, seed), make_controller("mpc", params), seed=seed
-    )
+    return run_episode(params, task, scripted_pilot(task, seed), "mpc", seed=seed)
 
 
 def scripted_results(name: str, seeds: range, workers: int = 0) -> list[EpisodeResult]:

@@ -16,20 +16,17 @@ from dataclasses import dataclass, field
 import numpy as np
 from flyinghand.groundstation.pilots.base import Command, Observation, Pilot
 from flyinghand.onboard.backend import CameraImage
-from flyinghand.onboard.clock import LockstepClock
-from flyinghand.onboard.controller import Controller
-from flyinghand.onboard.service import OnboardService, TickRecord, state_message
+from flyinghand.onboard.controllers import ControllerName
+from flyinghand.onboard.lockstep import Lockstep
+from flyinghand.onboard.service import TickRecord, state_message
+from flyinghand.onboard.stack import StackConfig, build_stack
 from flyinghand.onboard.twin.disturbances import DisturbanceConfig
 from flyinghand.onboard.twin.tasks import Task
-from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 from flyinghand.shared import messages as msg
-from flyinghand.shared.messages import Mode, StatusCode
+from flyinghand.shared.messages import StatusCode
 from flyinghand.shared.rotations import matrix_to_quat
 from flyinghand.shared.vehicle import VehicleParams
 
-PERIOD_S = 0.01
-RECORD_EVERY = 2
-"""Ticks per recorded row: 100 Hz loop, 50 Hz dataset."""
 AFTER_SUCCESS_S = 2.0
 """The episode goes on this long after success (the policy should learn to finish calmly)."""
 AFTER_PLAN_S = 1.0
@@ -58,41 +55,60 @@ def vehicle_state(rec: TickRecord) -> msg.VehicleState:
     return state_message(rec.t, rec.mode, rec.estimate, rec.reference)
 
 
+def episode_stack(
+    task: Task,
+    *,
+    seed: int,
+    controller: ControllerName = "mpc",
+    cameras: bool = False,
+    disturbances: DisturbanceConfig | None = None,
+    camera_rate_hz: float | None = None,
+) -> StackConfig:
+    """The stack an episode flies: ``flyinghand sim``'s for the same controller, in lockstep,
+    hovering in the task's scene."""
+    return StackConfig(
+        controller=controller,
+        clock="lockstep",
+        seed=seed,
+        start="hover",
+        task=task.name,
+        task_seed=task.seed,
+        cameras=cameras,
+        camera_rate_hz=camera_rate_hz,
+        disturbances=DisturbanceConfig() if disturbances is None else disturbances,
+    )
+
+
 def run_episode(
     params: VehicleParams,
     task: Task,
     pilot: Pilot,
-    controller: Controller,
+    controller: ControllerName = "mpc",
     *,
     seed: int,
     cameras: bool = False,
     disturbances: DisturbanceConfig | None = None,
     on_frame: FrameSink | None = None,
-    camera_rate_hz: float = 30.0,
+    camera_rate_hz: float | None = None,
 ) -> EpisodeResult:
     """Fly ``pilot`` on ``task`` (drawn already) until it ends; see the module docstring."""
-    clock = LockstepClock(PERIOD_S)
-    twin = TwinBackend(
-        params,
-        clock,
-        TwinConfig(
-            seed=seed,
-            start="hover",
-            cameras=cameras,
-            threaded_cameras=False,
-            camera_rate_hz=camera_rate_hz,
-            task=task.name,
-            task_seed=task.seed,
-            disturbances=DisturbanceConfig() if disturbances is None else disturbances,
-        ),
+    cfg = episode_stack(
+        task,
+        seed=seed,
+        controller=controller,
+        cameras=cameras,
+        disturbances=disturbances,
+        camera_rate_hz=camera_rate_hz,
     )
-    service = OnboardService(params, twin, clock, controller, initial_mode=Mode.HOVER)
-    service.start()
+    run = Lockstep(build_stack(cfg, params=params), source=pilot.name)
+    twin = run.service.backend
+    clock = run.service.clock
+    period = clock.period
+    record_every = params.rates.ticks_per_record
     task = twin.task  # the twin's own draw (the same seed: the same layout)
     assert task is not None and twin.plant is not None
     plant = twin.plant
     latest: dict[str, CameraImage] = {}
-    seq = 0
     success_t: float | None = None
     plan_done_t: float | None = None
     crashed = False
@@ -100,9 +116,9 @@ def run_episode(
     reason = "time limit"
     est = None
     try:
-        ticks = round(task.time_limit_s / PERIOD_S)
+        ticks = round(task.time_limit_s / period)
         for i in range(ticks):
-            t = i * PERIOD_S
+            t = i * period
             if est is None:
                 pos, quat, grip = plant.ee_pos, matrix_to_quat(plant.ee_R), plant.gripper
             else:
@@ -110,25 +126,15 @@ def run_episode(
             jpegs = {name: img.jpeg for name, img in latest.items()}
             obs = Observation(t, pos, quat, grip, task.scene(plant), jpegs)
             cmd = pilot.act(obs)
-            seq += 1
-            target = msg.EETarget(
-                seq=seq,
-                stamp=clock.now(),
-                ee_pos=cmd.ee_pos,
-                ee_quat=cmd.ee_quat,
-                gripper=cmd.gripper,
-                source=pilot.name,
-            )
-            service.submit(service.keys.ee_target, msg.encode(target))
+            run.target(cmd.ee_pos, cmd.ee_quat, cmd.gripper)
             if i == 0:
-                track = msg.ModeCommand(seq=1, request="track", source=pilot.name)
-                service.submit(service.keys.mode_cmd, msg.encode(track))
-            rec = service.tick()
+                run.mode("track")
+            rec = run.tick()
             est = rec.estimate
             for img in rec.images:
                 latest[img.camera] = img
             have_images = not cameras or len(latest) == len(twin.camera_names)
-            if on_frame is not None and i % RECORD_EVERY == 0 and have_images:
+            if on_frame is not None and i % record_every == 0 and have_images:
                 on_frame(cmd, rec, vehicle_state(rec), dict(latest))
                 frames += 1
             why = twin.crash_reason()
@@ -163,4 +169,4 @@ def run_episode(
             final_ee_pos=() if est is None else tuple(float(v) for v in est.ee_pos),
         )
     finally:
-        service.close()
+        run.close()

@@ -70,6 +70,8 @@ class VehicleLink:
         self._lock = threading.Lock()
         self.state = Stream()
         self.telemetry = Stream()
+        self.info = Stream()
+        """The vehicle's ``VehicleInfo``: the limits and rates it runs with."""
         self.cameras: dict[str, Stream] = {}
         self.statuses: deque[msg.Status] = deque(maxlen=1024)
         self.status_total = 0
@@ -98,7 +100,20 @@ class VehicleLink:
             ),
             self.session.declare_subscriber(keys.status, self._on_status),
             self.session.declare_subscriber(keys.cameras, self._on_camera),
+            self.session.declare_subscriber(keys.info, self._on(self.info, msg.VehicleInfo)),
         ]
+        self.query_info()
+
+    def query_info(self) -> None:
+        """Ask the vehicle what it runs with; the answer (if it is up) lands in ``info`` from
+        Zenoh's thread, as the once-a-second publication does."""
+        store = self._on(self.info, msg.VehicleInfo)
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                store(reply.ok)
+
+        self.session.get(self.keys.info, on_reply, timeout=2.0)
 
     def _on(self, stream: Stream, kind: type, then: Callable[[object], object] | None = None):
         def cb(sample: zenoh.Sample) -> None:

@@ -36,8 +36,10 @@ from flyinghand.groundstation.pilots.base import Command
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.realtime import take_realtime_priority
+from flyinghand.shared.vehicle import default_params
 
-FPS = 50
+FPS = round(default_params().rates.record_hz)
+"""Dataset rows per second (``vehicle.toml [rates] record_hz``)."""
 SAMPLER_RT_PRIORITY = 10
 """SCHED_FIFO priority of the 50 Hz sampler thread (below the onboard loop's 20): it works
 ~0.1 ms per row and must not wait behind encoders or the UI; 0 leaves it at normal priority."""

@@ -82,7 +82,6 @@ class ReplayPilot(Pilot):
 def replay(
     root: str | Path, index: int, *, disturbance_seed: int | None = None
 ) -> dict[str, float | int | str]:
-    from flyinghand.onboard.controllers import make_controller
 
     ep = load_episode(root, index)
     params = load_vehicle_params()
@@ -92,7 +91,7 @@ def replay(
         params,
         task,
         ReplayPilot(ep.action),
-        make_controller("mpc", params),
+        "mpc",
         seed=ep.seed if disturbance_seed is None else disturbance_seed,
         on_frame=lambda cmd, rec, state, images: flown.append(np.array(state.ee_pos)),
     )

@@ -7,12 +7,9 @@ import logging
 import signal
 from pathlib import Path
 
-from flyinghand.onboard.clock import make_clock
-from flyinghand.onboard.controllers import CONTROLLERS, make_base_controller, make_controller
+from flyinghand.onboard.controllers import CONTROLLERS
 from flyinghand.onboard.service import OnboardService
-from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
-from flyinghand.shared.keys import Keys
-from flyinghand.shared.messages import Mode
+from flyinghand.onboard.stack import BACKENDS, StackConfig, build_stack
 from flyinghand.shared.realtime import (
     ZENOH_THREADS,
     freeze_startup_heap,
@@ -20,10 +17,7 @@ from flyinghand.shared.realtime import (
     take_realtime_priority,
 )
 from flyinghand.shared.transport import DEFAULT_ENDPOINT, TransportConfig, open_session
-from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH, VehicleParams, load_vehicle_params
-
-CONTROL_PERIOD = 0.01  # 100 Hz
-
+from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH, load_vehicle_params
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +29,7 @@ DEFAULT_RT_PRIORITY = 20
 def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realtime") -> None:
     p.add_argument(
         "--backend",
-        choices=["twin"],
+        choices=list(BACKENDS),
         default="twin",
         help="vehicle backend (hardware drivers arrive in a later release)",
     )
@@ -78,7 +72,12 @@ def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realti
         help="a manipulation task's scene in the twin (drawn from --seed); the vehicle starts "
         "hovering at the task's start pose",
     )
-    p.add_argument("--camera-rate", type=float, default=30.0, help="camera frame rate (Hz)")
+    p.add_argument(
+        "--camera-rate",
+        type=float,
+        default=None,
+        help="camera frame rate (Hz; default: vehicle.toml's [rates] camera_hz)",
+    )
     p.add_argument("--no-cameras", action="store_true", help="do not render cameras")
     p.add_argument(
         "--camera-nice",
@@ -105,44 +104,56 @@ def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realti
     )
 
 
-def build_service(args: argparse.Namespace, params: VehicleParams | None = None) -> OnboardService:
-    params = params or load_vehicle_params(args.params)
-    if args.camera_rate <= 0:
+def onboard_argv(args: argparse.Namespace) -> list[str]:
+    """The command line that gives ``args``' onboard options (``add_onboard_args``): how
+    ``flyinghand sim`` hands its own onboard options to the vehicle process, every one of them."""
+    p = argparse.ArgumentParser(add_help=False)
+    add_onboard_args(p)
+    argv: list[str] = []
+    for action in p._actions:
+        value = getattr(args, action.dest, None)
+        flag = action.option_strings[0]
+        if value is None or value is False:
+            continue
+        if value is True:
+            argv.append(flag)
+        elif isinstance(value, list):
+            for v in value:
+                argv += [flag, str(v)]
+        else:
+            argv += [flag, str(value)]
+    return argv
+
+
+def stack_config(args: argparse.Namespace) -> StackConfig:
+    """The stack the options ask for (``flyinghand-onboard`` and ``flyinghand sim``)."""
+    if args.camera_rate is not None and args.camera_rate <= 0:
         raise SystemExit(f"--camera-rate must be > 0, got {args.camera_rate}")
-    clock = make_clock(args.clock, CONTROL_PERIOD)
-    backend = TwinBackend(
-        params,
-        clock,
-        TwinConfig(
-            seed=args.seed,
-            start="hover" if args.scene else args.start,
-            task=args.scene or "",
-            task_seed=args.seed,
-            cameras=not args.no_cameras,
-            camera_rate_hz=args.camera_rate,
-            threaded_cameras=args.clock == "realtime",
-            camera_niceness=args.camera_nice,
-        ),
-    )
-    controller = make_controller(args.controller, params)
-    base_controller = make_base_controller(args.controller, params)
-    transport = TransportConfig(
-        listen=tuple(args.listen or [DEFAULT_ENDPOINT]), connect=tuple(args.connect)
-    )
-    session = open_session(transport)
-    return OnboardService(
-        params,
-        backend,
-        clock,
-        controller,
-        keys=Keys(args.vehicle_id),
-        session=session,
-        initial_mode=Mode.HOVER if args.start == "hover" or args.scene else Mode.DISARMED,
-        base_controller=base_controller,
+    return StackConfig(
+        controller=args.controller,
+        backend=args.backend,
+        clock=args.clock,
+        seed=args.seed,
+        start="hover" if args.scene else args.start,
+        task=args.scene or "",
+        cameras=not args.no_cameras,
+        camera_rate_hz=args.camera_rate,
+        camera_niceness=args.camera_nice,
+        vehicle_id=args.vehicle_id,
+        params_path=args.params,
         # Just below the loop: never preempts it, never left holding the interpreter lock
         # behind the twin's renderers.
         publisher_priority=max(0, args.rt_priority - 1) if args.clock == "realtime" else 0,
     )
+
+
+def build_service(args: argparse.Namespace) -> OnboardService:
+    cfg = stack_config(args)
+    params = load_vehicle_params(cfg.params_path)  # a bad file fails before the link opens
+    transport = TransportConfig(
+        listen=tuple(args.listen or [DEFAULT_ENDPOINT]), connect=tuple(args.connect)
+    )
+    return build_stack(cfg, params=params, session=open_session(transport))
 
 
 def run_onboard(args: argparse.Namespace) -> int:

@@ -11,33 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from flyinghand.shared.limits import Limits
 from flyinghand.shared.messages import EETarget, Mode, ModeRequest, StatusCode
 from flyinghand.shared.rotations import Array
-
-
-@dataclass(frozen=True)
-class SafetyConfig:
-    workspace_lo: tuple[float, float, float] = (-3.0, -3.0, 0.15)
-    """Lower corner of the box EE targets must lie in (m, W)."""
-    workspace_hi: tuple[float, float, float] = (3.0, 3.0, 2.5)
-    max_target_jump_m: float = 0.5
-    """Largest accepted distance between consecutive targets (m)."""
-    target_timeout_s: float = 0.3
-    """No fresh target for this long while TRACKING -> HOLD at the last safe pose."""
-    link_timeout_s: float = 3.0
-    """Nothing at all from the ground for this long while flying -> LAND."""
-    max_ref_speed: float = 1.0
-    """Onboard rate limit of the tracked reference (m/s)."""
-    max_ref_ang_speed: float = 1.5
-    """Onboard rate limit of the reference orientation (rad/s)."""
-    takeoff_base_height: float = 1.2
-    """Base height the vehicle climbs to on arming (m)."""
-    land_speed: float = 0.35
-    """Descent rate of the landing reference (m/s)."""
-    ground_z: float = 0.0
-    touchdown_time_s: float = 0.4
-    """Feet on the ground and still for this long -> DISARMED."""
-
 
 # (mode, request) -> next mode. Anything else is denied with a reason.
 TRANSITIONS: dict[tuple[Mode, ModeRequest], Mode] = {
@@ -73,7 +49,7 @@ class Verdict:
 ACCEPT = Verdict(StatusCode.ACCEPTED, "accepted")
 
 
-def check_target(target: EETarget, previous: Array | None, cfg: SafetyConfig) -> Verdict:
+def check_target(target: EETarget, previous: Array | None, cfg: Limits) -> Verdict:
     """Validate one EE target against the workspace and the previous accepted position."""
     pos = np.asarray(target.ee_pos, dtype=float)
     quat = np.asarray(target.ee_quat, dtype=float)

@@ -32,7 +32,6 @@ from flyinghand.onboard.reference import Goal, ReferenceShaper
 from flyinghand.onboard.safety import (
     AIRBORNE_M,
     FLYING,
-    SafetyConfig,
     check_target,
     check_transition,
 )
@@ -123,18 +122,19 @@ class OnboardService:
         clock: Clock,
         controller: Controller,
         *,
-        safety: SafetyConfig = SafetyConfig(),
         keys: Keys = Keys(),
         session: zenoh.Session | None = None,
         initial_mode: Mode = Mode.DISARMED,
         base_controller: Controller | None = None,
         publisher_priority: int = 0,
+        controller_name: str = "",
     ) -> None:
         """``controller`` tracks EE targets (TRACKING, HOLD). ``base_controller``, if given,
         flies the base-centric phases (take-off and HOVER, LAND): an EE-centric cost leaves
         the base height free, and a 10-DoF vehicle can hold the EE goal from many heights.
         ``publisher_priority``: SCHED_FIFO priority of the outbox's publisher threads (0: normal;
-        give it just below the loop's when the loop runs real-time)."""
+        give it just below the loop's when the loop runs real-time). ``controller_name``: the
+        stack's registry name, published in the vehicle info (``stack.build_stack`` gives it)."""
         if initial_mode not in (Mode.DISARMED, Mode.HOVER):
             raise ValueError(f"initial mode must be DISARMED or HOVER, got {initial_mode}")
         self.params = params
@@ -143,9 +143,22 @@ class OnboardService:
         self.controller = controller
         self.base_controller = base_controller or controller
         self._active = self._controller_for(initial_mode)
-        self.safety = safety
+        self.safety = safety = params.limits
+        """The limits this service enforces and publishes: ``params.limits``, one source."""
         self.keys = keys
         self.session = session
+        self.info = msg.VehicleInfo(
+            vehicle=keys.vehicle,
+            backend=backend.name,
+            controller=controller_name or controller.name,
+            limits=params.limits,
+            rates=params.rates,
+        )
+        """What this vehicle runs with: published once a second and answered to queries, so a
+        ground station holds its operator to these limits (``Keys.info``)."""
+        self._info_payload = msg.encode(self.info)
+        self._info_every = max(1, round(params.rates.control_hz))
+        self._queryable: zenoh.Queryable | None = None
         self.mode = initial_mode
         self.allocator = Allocator(params.rotors)
         self.shaper = ReferenceShaper(
@@ -183,6 +196,7 @@ class OnboardService:
         if s is not None:
             k = self.keys
             topics = {"state": k.state, "telemetry": k.telemetry, "status": k.status}
+            topics["info"] = k.info
             topics |= {f"camera/{c}": k.camera(c) for c in self.backend.camera_names}
             for name, key in topics.items():
                 d = DELIVERY[name.split("/")[0]]
@@ -196,6 +210,10 @@ class OnboardService:
                 self.outbox.add(name, d.lane, pub.put, realtime=d.realtime)
             self.outbox.start()
             self.inbox.attach(s)
+            # Answered in Zenoh's thread from the bytes encoded once: a ground station that
+            # connects learns the limits at once, without waiting for the periodic put.
+            payload = self._info_payload
+            self._queryable = s.declare_queryable(k.info, lambda q: q.reply(k.info, payload))
             self._token = s.liveliness().declare_token(k.alive)
         est = estimate_state(self.params, self.backend.read())
         self._active.reset(est)
@@ -212,6 +230,9 @@ class OnboardService:
 
     def close(self) -> None:
         self.inbox.close()
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
         if self._token is not None:
             self._token.undeclare()
             self._token = None
@@ -521,6 +542,8 @@ class OnboardService:
         t = self._target
         state = state_message(now, self.mode, est, ref, seq=self._seq["state"], target=t)
         self.outbox.offer("state", msg.encode(state))
+        if self.ticks % self._info_every == 0:
+            self.outbox.offer("info", self._info_payload)
         self._seq["telemetry"] += 1
         zeros6 = (0.0,) * 6
         tel = msg.Telemetry(

@@ -38,6 +38,8 @@ DELIVERY: dict[str, Delivery] = {
     # (bounded, drops counted, rejections dropped first) on their own priority queue, which
     # state and frames never fill.
     "status": Delivery("status", False, "drop", "interactive_high"),
+    # Once a second, a few hundred bytes: beside the statuses.
+    "info": Delivery("status", True, "drop", "interactive_high"),
 }
 
 
@@ -76,6 +78,11 @@ class Keys:
     @property
     def cameras(self) -> str:
         return f"{self.root}/camera/*"
+
+    @property
+    def info(self) -> str:
+        """What the vehicle runs with (``messages.VehicleInfo``): limits, rates, stack."""
+        return f"{self.root}/info"
 
     @property
     def alive(self) -> str:

@@ -12,6 +12,7 @@ from typing import Literal, TypeVar
 
 import msgspec
 import numpy as np
+from flyinghand.shared.limits import Limits, Rates
 
 SCHEMA_VERSION = 1
 """Fields added with a default (read as that default from an older peer) keep the version."""
@@ -149,6 +150,18 @@ class CameraFrame(_Message, frozen=True, kw_only=True):
     capture_unix_s: float = -1.0
     """The same instant on the wall clock (Unix s; -1: unknown), for capture -> display
     latency on the ground (across hosts this needs synced clocks, e.g. chrony)."""
+
+
+class VehicleInfo(_Message, frozen=True, kw_only=True):
+    """What a vehicle runs with, for the ground to agree with: published once a second and
+    answered to a query on connect (``Keys.info``)."""
+
+    vehicle: str
+    backend: str
+    controller: str
+    limits: Limits
+    """The limits onboard enforces; a station holds its operator to these."""
+    rates: Rates
 
 
 class StatusCode(enum.StrEnum):

@@ -7,11 +7,13 @@ controller uses these nominal values; the twin perturbs a copy of them (model mi
 from __future__ import annotations
 
 import dataclasses
+import functools
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from flyinghand.shared.limits import Limits, Rates
 
 DEFAULT_PARAMS_PATH = Path(__file__).with_name("vehicle.toml")
 GRAVITY = 9.81
@@ -125,6 +127,8 @@ class VehicleParams:
     rotors: RotorParams
     arm: ArmParams
     gripper: GripperParams
+    limits: Limits
+    rates: Rates
     cameras: tuple[CameraParams, ...] = field(default_factory=tuple)
 
     @property
@@ -166,7 +170,7 @@ def load_vehicle_params(path: Path | str = DEFAULT_PARAMS_PATH) -> VehicleParams
         raise VehicleParamsError(f"vehicle parameter file not found: {path}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise VehicleParamsError(f"{path}: not valid TOML: {exc}") from exc
-    for section in ("base", "rotors", "arm", "gripper"):
+    for section in ("base", "rotors", "arm", "gripper", "limits", "rates"):
         if section not in raw:
             raise VehicleParamsError(f"{path}: missing section [{section}]")
     params = VehicleParams(
@@ -174,6 +178,8 @@ def load_vehicle_params(path: Path | str = DEFAULT_PARAMS_PATH) -> VehicleParams
         rotors=_build(RotorParams, raw["rotors"], "rotors"),  # type: ignore[arg-type]
         arm=_build(ArmParams, raw["arm"], "arm"),  # type: ignore[arg-type]
         gripper=_build(GripperParams, raw["gripper"], "gripper"),  # type: ignore[arg-type]
+        limits=_build(Limits, raw["limits"], "limits"),  # type: ignore[arg-type]
+        rates=_build(Rates, raw["rates"], "rates"),  # type: ignore[arg-type]
         cameras=tuple(
             _build(CameraParams, c, "camera")  # type: ignore[misc]
             for c in raw.get("camera", [])
@@ -220,8 +226,17 @@ def _check(p: VehicleParams, path: Path) -> None:
             f"{path}: hover needs {p.hover_thrust_per_rotor:.1f} N per rotor, more than 80 % "
             f"of thrust_max = {p.rotors.thrust_max} N"
         )
+    for section, problem in (("limits", p.limits.check()), ("rates", p.rates.check())):
+        if problem is not None:
+            raise VehicleParamsError(f"{path}: [{section}] {problem}")
     if len({c.name for c in p.cameras}) != len(p.cameras):
         raise VehicleParamsError(f"{path}: camera names must be unique")
     for c in p.cameras:
         if c.body not in ("base", "ee"):
             raise VehicleParamsError(f"{path}: camera {c.name!r} body must be 'base' or 'ee'")
+
+
+@functools.cache
+def default_params() -> VehicleParams:
+    """``vehicle.toml`` beside this module, loaded once (for defaults that need its values)."""
+    return load_vehicle_params()

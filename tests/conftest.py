@@ -10,7 +10,6 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from flyinghand.shared import messages as msg
-from flyinghand.shared.keys import Keys
 from flyinghand.shared.vehicle import VehicleParams, load_vehicle_params
 
 
@@ -58,39 +57,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-class InProcessPilot:
-    """Feeds encoded commands into a service exactly as the Zenoh callbacks would."""
-
-    def __init__(self, service, keys: Keys = Keys()) -> None:
-        self.service = service
-        self.keys = keys
-        self.seq = 0
-
-    def target(self, pos, quat=(1.0, 0.0, 0.0, 0.0), gripper=0.0) -> None:
-        self.seq += 1
-        self.service.submit(
-            self.keys.ee_target,
-            msg.encode(
-                msg.EETarget(
-                    seq=self.seq,
-                    stamp=self.service.clock.now(),
-                    ee_pos=tuple(map(float, pos)),
-                    ee_quat=tuple(map(float, quat)),
-                    gripper=gripper,
-                )
-            ),
-        )
-
-    def mode(self, request: str) -> None:
-        self.seq += 1
-        self.service.submit(
-            self.keys.mode_cmd,
-            msg.encode(
-                msg.ModeCommand(seq=self.seq, stamp=self.service.clock.now(), request=request)
-            ),
-        )
 
 
 def rmse(errors: list[np.ndarray]) -> float:

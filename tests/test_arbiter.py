@@ -15,13 +15,14 @@ from flyinghand.groundstation.arbiter import (
 from flyinghand.groundstation.autopilot.handover import Pose
 from flyinghand.groundstation.cockpit import status_notice
 from flyinghand.groundstation.teleop import PadState
-from flyinghand.onboard.safety import SafetyConfig, check_target
+from flyinghand.onboard.safety import check_target
 from flyinghand.shared import messages as msg
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.messages import Mode, StatusCode
 from flyinghand.shared.rotations import exp_so3, log_so3, matrix_to_quat
+from flyinghand.shared.vehicle import default_params
 
-SAFETY = SafetyConfig()
+SAFETY = default_params().limits
 PERIOD = 1.0 / 30.0
 LIMITS = TargetLimits(
     SAFETY.workspace_lo, SAFETY.workspace_hi, SAFETY.max_ref_speed, SAFETY.max_ref_ang_speed, PERIOD

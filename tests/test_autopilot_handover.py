@@ -17,9 +17,9 @@ from flyinghand.groundstation.autopilot.handover import (
     pad_touched,
 )
 from flyinghand.groundstation.teleop import PadState
-from flyinghand.onboard.safety import SafetyConfig
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import log_so3, matrix_to_quat, rot_z
+from flyinghand.shared.vehicle import default_params
 
 CAMERAS = ["base", "ee"]
 START = Pose(np.array([0.5, 0.0, 1.2]), np.eye(3), 0.0)
@@ -129,7 +129,7 @@ def test_rate_limit_from_a_far_policy_target():
     # 0.45 m away (onboard rejects jumps over 0.5 m) and turned 1 rad: the output glides.
     goal = START.pos + np.array([0.4, -0.2, 0.05])
     ap, _, clock = make(FakePolicy(constant_rows(goal, yaw=1.0)))
-    limits = SafetyConfig()
+    limits = default_params().limits
     with ap:
         ap.engage(START)
         wait_until(lambda: ap.latest_chunk() is not None)
@@ -319,7 +319,7 @@ def test_targets_outside_the_workspace_are_clipped_into_it():
         ap.engage(START)
         wait_until(lambda: ap.latest_chunk() is not None)
         clock.t += 5.0
-        assert ap.target().pos[2] == pytest.approx(SafetyConfig().workspace_lo[2])
+        assert ap.target().pos[2] == pytest.approx(default_params().limits.workspace_lo[2])
 
 
 def test_pad_touched():

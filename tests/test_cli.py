@@ -10,40 +10,74 @@ from pathlib import Path
 import pytest
 
 CLI = [sys.executable, "-m", "flyinghand.groundstation.cli"]
+ONBOARD = [sys.executable, "-m", "flyinghand.onboard.cli"]
 
 
 def _run(*args, timeout=120):
     return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.parametrize("command", [[], ["onboard"], ["sim"], ["bench"], ["bench", "twin"]])
+def _onboard(*args, timeout=120):
+    return subprocess.run([*ONBOARD, *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("command", [[], ["sim"], ["bench"], ["bench", "twin"]])
 def test_every_command_has_help(command):
     r = _run(*command, "--help")
     assert r.returncode == 0
     assert "usage: flyinghand" in r.stdout
 
 
+def test_every_command_in_the_parser_has_a_runner():
+    from flyinghand.groundstation.cli import COMMANDS, _parser
+
+    sub = next(a for a in _parser()._actions if a.dest == "command")
+    names = set()
+    for name, p in sub.choices.items():
+        bench = next((a for a in p._actions if a.dest == "bench"), None)
+        names |= {f"bench {b}" for b in bench.choices} if bench else {name}
+    assert names == set(COMMANDS)
+
+
 def test_onboard_help_names_the_required_flags():
-    out = _run("onboard", "--help").stdout
+    r = _onboard("--help")
+    assert r.returncode == 0 and "usage: flyinghand-onboard" in r.stdout
     for flag in ("--backend", "--clock", "--listen", "--seed", "--camera-rate"):
-        assert flag in out
+        assert flag in r.stdout
+
+
+def test_the_vehicle_is_no_longer_a_ground_station_command():
+    r = _run("onboard", "--help")
+    assert r.returncode == 2 and "invalid choice: 'onboard'" in r.stderr
 
 
 def test_wrong_flag_and_wrong_choice_are_named():
-    r = _run("onboard", "--clok", "lockstep")
+    r = _onboard("--clok", "lockstep")
     assert r.returncode == 2 and "--clok" in r.stderr
-    r = _run("onboard", "--backend", "px4")
+    r = _onboard("--backend", "px4")
     assert r.returncode == 2 and "invalid choice: 'px4'" in r.stderr
 
 
 def test_missing_params_file_is_a_clear_error(tmp_path):
-    r = _run("onboard", "--params", str(tmp_path / "nope.toml"), "--no-cameras")
+    r = _onboard("--params", str(tmp_path / "nope.toml"), "--no-cameras")
     assert r.returncode == 2
     assert "vehicle parameter file not found" in r.stderr and "nope.toml" in r.stderr
 
 
+def test_bad_limits_in_the_params_file_are_named(tmp_path):
+    from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH
+
+    bad = tmp_path / "vehicle.toml"
+    bad.write_text(
+        DEFAULT_PARAMS_PATH.read_text().replace("target_timeout_s = 0.3", "target_timeout_s = 5.0")
+    )
+    r = _onboard("--params", str(bad), "--no-cameras")
+    assert r.returncode == 2
+    assert "[limits] target_timeout_s must be shorter than link_timeout_s" in r.stderr
+
+
 def test_bad_endpoint_is_a_clear_error():
-    r = _run("onboard", "--listen", "127.0.0.1:7447", "--no-cameras")
+    r = _onboard("--listen", "127.0.0.1:7447", "--no-cameras")
     assert r.returncode == 2 and "is not of the form tcp/HOST:PORT" in r.stderr
 
 

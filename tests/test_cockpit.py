@@ -60,14 +60,18 @@ def _state(mode: msg.Mode, z: float) -> msg.VehicleState:
 
 def test_the_buttons_offer_what_onboard_would_accept_now():
     from flyinghand.groundstation.cockpit import possible_requests
-    from flyinghand.onboard.safety import SafetyConfig
+    from flyinghand.shared.vehicle import default_params
 
     gear = 0.2
     M = msg.Mode
 
     def possible(mode, z, *, ctrl=True, age=0.05):
         return possible_requests(
-            _state(mode, z), age, is_controller=ctrl, safety=SafetyConfig(), gear_height=gear
+            _state(mode, z),
+            age,
+            is_controller=ctrl,
+            safety=default_params().limits,
+            gear_height=gear,
         )
 
     on_ground, flying = gear + 0.01, 1.2

@@ -6,6 +6,8 @@ import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+PIP = [sys.executable, "-m", "pip"]
+ONBOARD = [sys.executable, "-m", "flyinghand.onboard.cli"]
 
 
 def test_wheel_installs_under_the_flyinghand_namespace(tmp_path):
@@ -78,3 +80,71 @@ def test_wheel_installs_under_the_flyinghand_namespace(tmp_path):
         check=True,
     )
     assert str(target) in out.stdout
+
+
+BLOCKER = '''
+import importlib.abc, sys
+BLOCKED = ("torch", "matplotlib", "viser", "playwright", "flyinghand.groundstation",
+           "flyinghand.webui")
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name in BLOCKED or name.startswith(tuple(b + "." for b in BLOCKED)):
+            raise ModuleNotFoundError(f"No module named {name!r} (blocked)", name=name)
+sys.meta_path.insert(0, Block())
+'''
+
+
+def test_the_vehicle_runs_from_the_wheel_without_torch_or_the_ground_station(
+    tmp_path, free_port
+):
+    """``pip install flyinghand`` without extras is a flight computer's install: the onboard
+    entry point must not import torch, matplotlib, viser or any ground-station module."""
+    subprocess.run(
+        [*PIP, "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(ROOT)],
+        check=True,
+        timeout=300,
+    )
+    wheel = next(tmp_path.glob("flyinghand-*.whl"))
+    entry = zipfile.ZipFile(wheel).read(
+        f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info/entry_points.txt"
+    )
+    assert b"flyinghand-onboard = flyinghand.onboard.cli:main" in entry
+    target = tmp_path / "site"
+    subprocess.run(
+        [*PIP, "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+        check=True,
+        timeout=300,
+    )
+    blocker = tmp_path / "blocker"
+    blocker.mkdir()
+    (blocker / "sitecustomize.py").write_text(BLOCKER)
+    env = {
+        "PYTHONPATH": f"{blocker}:{target}",
+        "PATH": "/usr/bin:/bin",
+        "HOME": str(Path.home()),  # the MPC's compiled solver cache
+    }
+    probe = subprocess.run(
+        [sys.executable, "-c", "import torch"], cwd=tmp_path, env=env, capture_output=True
+    )
+    assert probe.returncode == 1 and b"blocked" in probe.stderr  # the blocker works
+    r = subprocess.run(
+        [
+            *ONBOARD,
+            *("--backend", "twin", "--clock", "lockstep", "--duration", "1", "--no-cameras"),
+            *("--listen", f"tcp/127.0.0.1:{free_port}"),
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "onboard: twin backend, lockstep clock" in r.stdout
+    assert str(target) in subprocess.run(
+        [sys.executable, "-c", "import flyinghand.onboard.cli as c; print(c.__file__)"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+    ).stdout

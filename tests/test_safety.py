@@ -1,9 +1,10 @@
 import numpy as np
 import pytest
-from flyinghand.onboard.safety import SafetyConfig, check_target, check_transition
+from flyinghand.onboard.safety import check_target, check_transition
 from flyinghand.shared.messages import EETarget, Mode, StatusCode
+from flyinghand.shared.vehicle import default_params
 
-CFG = SafetyConfig()
+CFG = default_params().limits
 
 
 @pytest.mark.parametrize(

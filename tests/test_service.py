@@ -2,28 +2,20 @@
 
 import numpy as np
 import pytest
-from conftest import InProcessPilot, rmse
-from flyinghand.onboard.baseline import BaselineController
-from flyinghand.onboard.clock import LockstepClock
-from flyinghand.onboard.service import OnboardService
-from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
+from conftest import rmse
+from flyinghand.onboard.lockstep import Lockstep
+from flyinghand.onboard.stack import StackConfig, build_stack
 from flyinghand.shared.messages import Mode, StatusCode
 
 HOVER_EE = np.array([0.0, 0.0, 1.3])
 
 
-def _service(params, *, start="hover", seed=0):
-    clock = LockstepClock(0.01)
-    twin = TwinBackend(params, clock, TwinConfig(start=start, cameras=False, seed=seed))
-    svc = OnboardService(
-        params,
-        twin,
-        clock,
-        BaselineController(params),
-        initial_mode=Mode.HOVER if start == "hover" else Mode.DISARMED,
+def _service(params, *, start="hover", seed=0, controller="baseline", task=""):
+    cfg = StackConfig(
+        controller=controller, clock="lockstep", start=start, seed=seed, cameras=False, task=task
     )
-    svc.start()
-    return svc, twin, InProcessPilot(svc)
+    run = Lockstep(build_stack(cfg, params=params))
+    return run.service, run.service.backend, run
 
 
 def _fly(svc, pilot, twin, target, seconds, statuses=None):
@@ -105,7 +97,7 @@ def test_bad_targets_are_rejected_and_the_vehicle_keeps_flying(params, payload_k
         elif payload_kind == "outside":
             pilot.target((0.0, 0.0, 7.5))
         else:
-            svc.submit(pilot.keys.ee_target, b"\x93\xa3not a target")
+            svc.submit(svc.keys.ee_target, b"\x93\xa3not a target")
         statuses.extend(svc.tick().statuses)
     # One status per (key, code) per period, the next one counting those held back.
     rejections = [s for s in statuses if not s.accepted]
@@ -171,19 +163,7 @@ def test_take_off_track_and_land_from_the_ground(params):
 
 def test_default_stack_takes_off_tracks_with_the_mpc_and_lands(params):
     """The CLI's stack: MPC + L1 tracks, the cascaded PID takes off, hovers and lands."""
-    from flyinghand.onboard.controllers import make_controller
-
-    clock = LockstepClock(0.01)
-    twin = TwinBackend(params, clock, TwinConfig(start="ground", cameras=False))
-    svc = OnboardService(
-        params,
-        twin,
-        clock,
-        make_controller("mpc", params),
-        base_controller=BaselineController(params),
-    )
-    svc.start()
-    pilot = InProcessPilot(svc)
+    svc, twin, pilot = _service(params, start="ground", controller="mpc")
     pilot.mode("arm")
     svc.tick()
     _fly(svc, pilot, twin, lambda: svc.shaper.current.ee_pos, 8.0)
@@ -211,10 +191,7 @@ def test_task_success_is_reported_once_when_the_detector_fires(params):
     from flyinghand.onboard.twin.tasks.base import set_free_pose
     from flyinghand.onboard.twin.tasks.peg_in_hole import PEG_HALF_LENGTH
 
-    clock = LockstepClock(0.01)
-    twin = TwinBackend(params, clock, TwinConfig(start="hover", cameras=False, task="peg_in_hole"))
-    svc = OnboardService(params, twin, clock, BaselineController(params), initial_mode=Mode.HOVER)
-    svc.start()
+    svc, twin, _ = _service(params, task="peg_in_hole")
     codes = [s.code for _ in range(20) for s in svc.tick().statuses]
     assert StatusCode.TASK_SUCCESS not in codes
     # Put the peg in the hole (as if flown there); the detector fires on the next tick, once.

@@ -34,8 +34,7 @@ def onboard(free_port, tmp_path):
         [
             sys.executable,
             "-m",
-            "flyinghand.groundstation.cli",
-            "onboard",
+            "flyinghand.onboard.cli",
             "--backend",
             "twin",
             "--clock",

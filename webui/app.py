@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 
 from flyinghand.groundstation.lease import new_token
 from flyinghand.groundstation.link import VehicleLink
+from flyinghand.onboard.app import onboard_argv
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.transport import DEFAULT_ENDPOINT, TransportConfig
 from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH, load_vehicle_params
@@ -166,7 +167,7 @@ def run_ground(args: argparse.Namespace) -> int:
 
 def onboard_command(*options: str) -> list[str]:
     """The onboard service as a child process of this Python, with ``options``."""
-    return [sys.executable, "-m", "flyinghand.groundstation.cli", "onboard", *options]
+    return [sys.executable, "-m", "flyinghand.onboard.cli", *options]
 
 
 def free_loopback_endpoint() -> str:
@@ -236,27 +237,9 @@ class OnboardChild:
 
 def run_sim(args: argparse.Namespace) -> int:
     endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
-    cmd = onboard_command()
-    for name in (
-        "clock",
-        "vehicle_id",
-        "params",
-        "seed",
-        "start",
-        "camera_rate",
-        "controller",
-        "rt_priority",
-        "camera_nice",
-    ):
-        cmd += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
-    for ep in args.listen or [DEFAULT_ENDPOINT]:
-        cmd += ["--listen", ep]
-    if args.no_cameras:
-        cmd.append("--no-cameras")
-    if args.scene:
-        cmd += ["--scene", args.scene]
-    if args.duration is not None:
-        cmd += ["--duration", str(args.duration)]
+    if not args.listen:
+        args.listen = [DEFAULT_ENDPOINT]
+    cmd = onboard_command(*onboard_argv(args))
     onboard = OnboardChild(cmd)
     try:
         time.sleep(0.5)

@@ -18,6 +18,7 @@ import viser
 from flyinghand.groundstation.autopilot.errors import PolicyError
 from flyinghand.groundstation.autopilot.handover import Autopilot, AutopilotError
 from flyinghand.groundstation.lease import ControlLease, LeaseError
+from flyinghand.shared.extras import MissingExtra, missing_modules, require
 
 Notify = Callable[[int, str, str], None]
 """(client id, title, body): tell one browser why its request did not happen."""
@@ -33,13 +34,18 @@ def _segments(points: np.ndarray) -> np.ndarray:
 
 
 def _import_torch() -> None:
-    import flyinghand.groundstation.autopilot.policy  # noqa: F401  (imports torch)
+    if not missing_modules("autopilot"):  # without the extra, loading says what to install
+        import flyinghand.groundstation.autopilot.policy  # noqa: F401  (imports torch)
 
 
 def load_policy(path: str):
     """``ACTPolicy.load``, imported only now: a station without an autopilot never imports
     torch. Inference gets half this machine's cores (``threads``): under ``flyinghand sim``
     the onboard loop and the twin's renderer share it."""
+    try:
+        require("autopilot", "the autopilot")
+    except MissingExtra as exc:
+        raise PolicyError(str(exc)) from exc
     from flyinghand.groundstation.autopilot.policy import ACTPolicy
     from flyinghand.groundstation.autopilot.threads import use_threads
 

@@ -57,8 +57,8 @@ from flyinghand.groundstation.teleop import (
     SenderClock,
     choose_pad,
 )
-from flyinghand.onboard.safety import SafetyConfig
 from flyinghand.shared import messages as msg
+from flyinghand.shared.limits import limits_mismatch
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix, rot_z, yaw_of
 from flyinghand.shared.vehicle import VehicleParams
@@ -292,7 +292,6 @@ class GroundStation:
         token: str,
         host: str = "127.0.0.1",
         port: int = 8080,
-        safety: SafetyConfig = SafetyConfig(),
         rate_hz: float = 30.0,
         host_pad: HostGamepad | None = None,
         recording: EpisodeRecording | None = None,
@@ -310,7 +309,9 @@ class GroundStation:
         self.link = link
         self.params = params
         self.lease = ControlLease(token)
-        self.safety = safety
+        self.safety = safety = params.limits
+        """The limits this station holds its operator to: the vehicle must run with the same
+        (``limits_problem``); they come from the vehicle parameter file both sides load."""
         self.period = 1.0 / rate_hz
         self.host_pad = host_pad
         """A pad on this host (SDL): drives the target for the controlling browser while that
@@ -558,11 +559,31 @@ class GroundStation:
         if self.recording is not None and before not in (None, self.lease.holder):
             self.recording.event("takeover", f"browser {self.lease.holder} from {before}")
 
+    def limits_problem(self) -> str | None:
+        """Why this station will not command the vehicle (None: it will): the vehicle said it
+        enforces other limits than the ones this station shapes its targets by, so targets
+        the operator is shown as fine would be rejected or flown differently onboard."""
+        info = self.link.info.latest
+        if not isinstance(info, msg.VehicleInfo):
+            return None  # an older or silent vehicle: its own checks still hold
+        diff = limits_mismatch(self.safety, info.limits)
+        if not diff:
+            return None
+        return (
+            f"vehicle '{info.vehicle}' runs with other limits than this station "
+            f"({'; '.join(diff)}): start the station with the vehicle's parameter file "
+            "(--params). Only E-STOP is sent until then."
+        )
+
     def _command(self, panel: ClientPanel, request: msg.ModeRequest) -> None:
         try:
             self.lease.require_controller(panel.client.client_id, f"'{request}'")
         except LeaseError as e:
             self._notify(panel, "Refused", str(e))
+            return
+        problem = self.limits_problem()
+        if problem is not None and request != "estop":
+            self._notify(panel, "Refused", problem)
             return
         self.hand_back(f"'{request}' pressed")
         if request == "arm":
@@ -805,6 +826,11 @@ class GroundStation:
     def _send_target(self) -> int:
         """Send the arbiter's target if a browser holds control; returns its seq (-1: none)."""
         *_, lost = self._observe()
+        if self.limits_problem() is not None:
+            if self.autopilot.engaged:
+                self.hand_back("the vehicle's limits differ from this station's")
+            self.link.stop_targets()
+            return -1
         if self.lease.holder is None or lost:
             if self.autopilot.engaged:
                 self.hand_back("link lost" if lost else "no browser has control")
@@ -840,11 +866,14 @@ class GroundStation:
         if self.record is not None:
             self.record.poll()
         state, age, lost = self._observe()
+        problem = self.limits_problem()
         self.banner.content = (
             f"### ⚠ LINK LOST: no vehicle state for {age:.1f} s"
             if lost and age is not None
             else "### ⚠ LINK LOST: no vehicle state yet"
             if lost
+            else f"### ⚠ NOT COMMANDING: {problem}"
+            if problem is not None
             else ""
         )
         self.restart_button.visible = lost and self._restart_vehicle is not None

@@ -22,6 +22,7 @@ from flyinghand.groundstation.autopilot.pilot import ACTPilot
 from flyinghand.groundstation.autopilot.policy import ACTPolicy
 from flyinghand.groundstation.dataset.video import VideoEncoder
 from flyinghand.groundstation.episode import EpisodeResult, run_episode
+from flyinghand.groundstation.recorder import FPS
 from flyinghand.onboard.twin.tasks import make_task
 from flyinghand.shared.benchreport import report
 from flyinghand.shared.vehicle import load_vehicle_params
@@ -47,7 +48,6 @@ def evaluate(
     ensemble: float | None = None,
     progress: bool = True,
 ) -> list[EpisodeResult]:
-    from flyinghand.onboard.controllers import make_controller
     from tqdm import tqdm
 
     make_task(task_name, seed)  # an unknown task fails before anything runs
@@ -69,7 +69,7 @@ def evaluate(
                 frame = _side_by_side(images, names)
                 if enc is None:
                     h, w = frame.shape[:2]
-                    enc = VideoEncoder(out / f"trial-{s:04d}.mp4", w, h, fps=50)
+                    enc = VideoEncoder(out / f"trial-{s:04d}.mp4", w, h, fps=FPS)
                 enc.add(frame)
 
         try:
@@ -77,7 +77,7 @@ def evaluate(
                 params,
                 make_task(task_name, s),
                 ACTPilot(policy, execute=execute, ensemble=ensemble),
-                make_controller("mpc", params),
+                "mpc",
                 seed=s,
                 cameras=True,
                 on_frame=on_frame,

@@ -12,7 +12,7 @@ is left of the current one lasts no longer than the last inference took (x ``pre
 so it arrives about as the current one runs out; if it is late, the last action is held until
 it comes. The targets pass a rate limiter that
 starts at the operator's target of the moment of engaging. Consecutive outputs therefore never
-move faster than the onboard reference may (``SafetyConfig.max_ref_speed`` and
+move faster than the onboard reference may (``Limits.max_ref_speed`` and
 ``max_ref_ang_speed``) — a policy whose first action lies 40 cm away glides there instead of
 jumping (onboard would reject a jump over 0.5 m) — and ``disengage`` returns the last output,
 so the operator's target continues from exactly where the policy left it.
@@ -31,13 +31,13 @@ from typing import Literal, Protocol
 import numpy as np
 from flyinghand.groundstation.link import VehicleLink
 from flyinghand.groundstation.teleop import PadState
-from flyinghand.onboard.safety import SafetyConfig
 from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import exp_so3, log_so3, matrix_to_quat, quat_to_matrix
+from flyinghand.shared.vehicle import default_params
 
-ACTION_HZ = 50.0
-"""Chunk actions are 50 Hz steps (the datasets' rate)."""
+ACTION_HZ = default_params().rates.record_hz
+"""Chunk actions are steps at the datasets' rate (50 Hz)."""
 
 
 class AutopilotError(RuntimeError):
@@ -111,9 +111,9 @@ def pad_touched(pad: PadState | None, deadband: float) -> bool:
 
 @dataclass(frozen=True)
 class HandoverConfig:
-    max_speed: float = SafetyConfig.max_ref_speed
+    max_speed: float = default_params().limits.max_ref_speed
     """Output position speed limit (m/s): the onboard reference's."""
-    max_ang_speed: float = SafetyConfig.max_ref_ang_speed
+    max_ang_speed: float = default_params().limits.max_ref_ang_speed
     """Output rotation speed limit (rad/s): the onboard reference's."""
     max_gripper_rate: float = 4.0
     """Gripper command change per second (fully open to closed in 0.25 s)."""
@@ -127,8 +127,8 @@ class HandoverConfig:
     preview_period_s: float = 0.2
     """Preview chunks are queried this often while not engaged (inference shares the CPU)."""
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = (
-        SafetyConfig.workspace_lo,
-        SafetyConfig.workspace_hi,
+        default_params().limits.workspace_lo,
+        default_params().limits.workspace_hi,
     )
     """Policy targets are clipped into this box: onboard would reject a target outside it."""
 

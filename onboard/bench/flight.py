@@ -1,8 +1,7 @@
 """Closed-loop flights in lockstep, shared by the benchmarks and the tests.
 
-The pilot feeds EE targets into the onboard service exactly as the Zenoh link would (encoded
-payloads into the inbox), so benchmarks measure the real loop: checks, shaping, controller,
-allocation, twin.
+The trajectory's targets enter the stack through ``Lockstep`` as the Zenoh link would deliver
+them, so benchmarks measure the real loop: checks, shaping, controller, allocation, twin.
 """
 
 from __future__ import annotations
@@ -11,13 +10,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from flyinghand.onboard.clock import LockstepClock
-from flyinghand.onboard.controller import Controller
-from flyinghand.onboard.service import OnboardService, TickRecord
+from flyinghand.onboard.controllers import ControllerName
+from flyinghand.onboard.lockstep import Lockstep
+from flyinghand.onboard.service import TickRecord
+from flyinghand.onboard.stack import StackConfig, build_stack
 from flyinghand.onboard.twin.disturbances import DisturbanceConfig
-from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
-from flyinghand.shared import messages as msg
-from flyinghand.shared.messages import Mode
 from flyinghand.shared.rotations import Array
 from flyinghand.shared.vehicle import VehicleParams
 
@@ -61,7 +58,7 @@ class Flight:
 
 def fly(
     params: VehicleParams,
-    controller: Controller,
+    controller: ControllerName,
     trajectory: Trajectory,
     *,
     seconds: float,
@@ -69,36 +66,26 @@ def fly(
     disturbances: DisturbanceConfig | None = None,
     on_tick: Callable[[TickRecord], None] | None = None,
 ) -> Flight:
-    """Hover at trajectory(0), track for ``seconds``; the error is the twin's true EE."""
-    clock = LockstepClock(0.01)
-    twin = TwinBackend(
-        params,
-        clock,
-        TwinConfig(
-            seed=seed,
-            start="hover",
-            cameras=False,
-            hover_ee=tuple(trajectory(0.0)),
-            disturbances=DisturbanceConfig() if disturbances is None else disturbances,
-        ),
+    """Hover at trajectory(0), track for ``seconds`` with stack ``controller``; the error is the
+    twin's true EE."""
+    cfg = StackConfig(
+        controller=controller,
+        clock="lockstep",
+        seed=seed,
+        start="hover",
+        cameras=False,
+        hover_ee=tuple(trajectory(0.0)),
+        disturbances=DisturbanceConfig() if disturbances is None else disturbances,
     )
-    service = OnboardService(params, twin, clock, controller, initial_mode=Mode.HOVER)
-    service.start()
+    run = Lockstep(build_stack(cfg, params=params))
+    twin = run.service.backend
     flight = Flight()
-    seq = 0
-
-    def send(payload: msg.EETarget | msg.ModeCommand, key: str) -> None:
-        service.submit(key, msg.encode(payload))
-
-    send(msg.EETarget(seq=0, stamp=0.0, ee_pos=tuple(trajectory(0.0))), service.keys.ee_target)
-    send(msg.ModeCommand(seq=0, request="track"), service.keys.mode_cmd)
+    run.target(trajectory(0.0))
+    run.mode("track")
     try:
-        for _ in range(round(seconds / clock.period)):
-            t = clock.now()
-            goal = trajectory(t + clock.period)
-            seq += 1
-            send(msg.EETarget(seq=seq, stamp=t, ee_pos=tuple(goal)), service.keys.ee_target)
-            rec = service.tick()
+        for _ in range(round(seconds / run.service.clock.period)):
+            run.target(trajectory(run.now + run.service.clock.period))
+            rec = run.tick()
             if on_tick is not None:
                 on_tick(rec)
             flight.t.append(rec.t)
@@ -114,5 +101,5 @@ def fly(
                 flight.crashed = True
                 break
     finally:
-        service.close()
+        run.close()
     return flight

@@ -9,7 +9,6 @@ import os
 
 import numpy as np
 from flyinghand.onboard.bench.flight import TRAJECTORIES, fly
-from flyinghand.onboard.controllers import make_controller
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.vehicle import load_vehicle_params
 
@@ -21,7 +20,6 @@ def run_bench_mpc(args: argparse.Namespace) -> int:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
     params = load_vehicle_params()
-    controller = make_controller("mpc", params)
     ticks: list[float] = []
     lin: list[float] = []
     qp: list[float] = []
@@ -41,9 +39,9 @@ def run_bench_mpc(args: argparse.Namespace) -> int:
     gc.freeze()  # the collector's pauses are not the solver's (seen: 60-400 ms spikes)
     flight = fly(
         params,
-        controller,
+        "mpc",
         TRAJECTORIES[args.trajectory],
-        seconds=args.ticks / 100,
+        seconds=args.ticks * params.rates.control_period_s,
         seed=args.seed,
         on_tick=record,
     )

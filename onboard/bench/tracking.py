@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 from flyinghand.onboard.bench.flight import TRAJECTORIES, fly
-from flyinghand.onboard.controllers import EXPERIMENT_I, make_controller
+from flyinghand.onboard.controllers import EXPERIMENT_I
 from flyinghand.shared.vehicle import load_vehicle_params
 
 PAPER_CM = {  # Table "tracking" of the paper, hardware, mean over 3 repeats
@@ -39,7 +39,7 @@ def _run(job: tuple[str, str, int, float]) -> dict:
     t0 = time.perf_counter()
     f = fly(
         params,
-        make_controller(EXPERIMENT_I[controller], params),  # the paper's labels
+        EXPERIMENT_I[controller],  # the paper's labels
         TRAJECTORIES[trajectory],
         seconds=seconds,
         seed=seed,

@@ -9,12 +9,10 @@ import time
 import mujoco
 import numpy as np
 from flyinghand.onboard.app import DEFAULT_RT_PRIORITY
-from flyinghand.onboard.clock import RealtimeClock
-from flyinghand.onboard.controllers import make_base_controller, make_controller
-from flyinghand.onboard.service import OnboardService, TickRecord
+from flyinghand.onboard.service import TickRecord
+from flyinghand.onboard.stack import StackConfig, build_stack
 from flyinghand.onboard.twin.cameras import CameraRig
 from flyinghand.onboard.twin.plant import Plant
-from flyinghand.onboard.twin.twin import TwinBackend, TwinConfig
 from flyinghand.shared import messages as msg
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.messages import Mode
@@ -68,20 +66,12 @@ def _render(params, frames: int) -> dict[str, float]:
 
 
 def _loop(params, seconds: float) -> dict[str, float]:
-    clock = RealtimeClock(0.01)
-    backend = TwinBackend(params, clock, TwinConfig(start="hover", threaded_cameras=True))
     session = open_session(TransportConfig(listen=("tcp/127.0.0.1:0",)))
-    # The default stack, tracking: MPC + L1 flies, the baseline waits for HOVER/LAND.
-    service = OnboardService(
-        params,
-        backend,
-        clock,
-        make_controller("mpc", params),
-        base_controller=make_base_controller("mpc", params),
-        session=session,
-        initial_mode=Mode.HOVER,
-        publisher_priority=DEFAULT_RT_PRIORITY - 1,  # as `flyinghand onboard` runs them
-    )
+    # The default stack, tracking: MPC + L1 flies, the baseline waits for HOVER/LAND; the
+    # publishers just below the loop, as `flyinghand-onboard` runs them.
+    cfg = StackConfig(start="hover", publisher_priority=DEFAULT_RT_PRIORITY - 1)
+    service = build_stack(cfg, params=params, session=session)
+    clock, backend = service.clock, service.backend
     periods: list[float] = []
     ticks: list[float] = []
 

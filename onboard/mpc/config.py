@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from flyinghand.shared.vehicle import VehicleParams
+from flyinghand.shared.world import wall_halfspaces
 
 
 @dataclass(frozen=True)
@@ -76,11 +77,10 @@ class MPCConfig:
     N: int = 100
     dt: float = 0.025
     """Stage length (s): horizon 2.5 s."""
-    control_period: float = 0.01
     weights: MPCWeights = MPCWeights()
     limits: MPCLimits = MPCLimits()
-    walls: tuple[tuple[float, float, float, float], ...] = ((1.0, 0.0, 0.0, 2.45),)
-    """Half-spaces n.p <= d for base and EE (the twin's wall stands at x = 2.55 m)."""
+    walls: tuple[tuple[float, float, float, float], ...] = wall_halfspaces()
+    """Half-spaces n.p <= d for base and EE: the world's walls (``shared/world.py``)."""
     floor_z: float = 0.0
     preview_s: float = 0.5
     """The target is extrapolated along its velocity this far into the horizon (s); further
