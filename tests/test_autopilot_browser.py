@@ -32,9 +32,13 @@ ATTEMPTS = 5
 HIDE_3D = """() => document.querySelectorAll("canvas").forEach((c) => {
   if (c.width > 300) c.parentElement.style.display = "none"; })"""
 
-pytestmark = pytest.mark.skipif(
-    shutil.which(CHROMIUM) is None, reason=f"{CHROMIUM} missing (apt-get install chromium)"
-)
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        shutil.which(CHROMIUM) is None, reason=f"{CHROMIUM} missing (apt-get install chromium)"
+    ),
+]
 
 # A pad whose state the test sets through window.__pad, with a real stick's noise (well inside
 # the deadzone): the station hears a field only when its value changes, so a perfectly still

@@ -35,6 +35,8 @@ VIEWPORT = {"width": 1280, "height": 720}
 DRAG_M = 0.3
 
 pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.slow,
     pytest.mark.skipif(
         shutil.which(CHROMIUM) is None, reason=f"{CHROMIUM} missing (apt-get install chromium)"
     ),

@@ -21,9 +21,13 @@ from flyinghand.webui.gizmo import owner_scope
 ONBOARD_OPTS = ("--start", "hover", "--camera-rate", "10", "--controller", "baseline")
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
 
-pytestmark = pytest.mark.skipif(
-    shutil.which(CHROMIUM) is None, reason=f"{CHROMIUM} missing (apt-get install chromium)"
-)
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        shutil.which(CHROMIUM) is None, reason=f"{CHROMIUM} missing (apt-get install chromium)"
+    ),
+]
 
 # A pad whose state the test sets through window.__pad; replaces the browser's Gamepad API.
 FAKE_PAD = """
@@ -215,11 +219,24 @@ def test_cockpit_in_the_browser(browser, flight):
     _pad_stopped(station, link, "kept drifting after the deadman was released")
     # Recording from the panel, the hotkeys and the pad: start, keep; start, discard.
     rec = station.recording
+    t_click = time.monotonic()
     _button(page, "Start (R)").click()
     wait_for(lambda: rec.recording, 10, "recording to start")
+    t_on = time.monotonic()
     time.sleep(1.5)
+    t_press = time.monotonic()
     page.keyboard.press("s")
     wait_for(lambda: rec.writer.total_episodes == 1, 20, "the episode kept")
+    t_kept = time.monotonic()
+    # Every 50 Hz slot between start and keep is a row, or a missed slot counted (never
+    # silent): as many as the take lasted, however slowly the loaded page passed the keys on.
+    rows = dataset_info(rec.writer.root)["frames"]
+    slots = rows + rec.late_samples
+    assert 50 * (t_press - t_on) - 3 <= slots <= 50 * (t_kept - t_click) + 3, (
+        slots,
+        t_press - t_on,
+        t_kept - t_click,
+    )
     page.get_by_text("kept episode 0").first.wait_for(timeout=10_000)
     page.keyboard.press("r")
     wait_for(lambda: rec.recording, 10, "recording to start from the R key")
@@ -229,8 +246,7 @@ def test_cockpit_in_the_browser(browser, flight):
     page.evaluate("window.__pad.buttons[3] = false")
     assert rec.writer.total_episodes == 1
     assert check_dataset(rec.writer.root) == []
-    # ~1.5 s at 50 Hz; a starved sampler's missed slots are counted, never silent.
-    assert 50 <= dataset_info(rec.writer.root)["frames"] + rec.late_samples <= 150
+    assert dataset_info(rec.writer.root)["frames"] == rows  # the discarded take left nothing
 
     # A hidden tab sends nothing, so the target freezes even with the deadman held.
     page.evaluate("window.__pad.buttons[5] = true")
