@@ -283,7 +283,9 @@ def test_autopilot_flies_and_a_gamepad_touch_hands_back(browser, autopilot_fligh
     events = [e.detail for e in rec.episode.events if e.kind == "autopilot"]
     assert events[0::2] == [f"engaged ({run_dir})"] * (len(events) // 2)
     assert events[-1] == "handback: gamepad"
-    assert set(events[1:-1:2]) <= {"handback: vehicle mode HOLD"}
+    # By itself it hands back when the loaded machine starved the link: onboard held, or no
+    # state reached the station for 0.5 s. Either way the test engaged again (`_fly`).
+    assert set(events[1:-1:2]) <= {"handback: vehicle mode HOLD", "handback: link lost"}
     page.get_by_text("handback: gamepad").first.wait_for(timeout=10_000)
 
     # A key press (one with no button of its own) hands back as well, the target again

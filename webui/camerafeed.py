@@ -184,7 +184,7 @@ def _tagged(frame: msg.CameraFrame, name: str) -> bytes:
 WORKER_JS = r"""
 // The page's camera worker: one socket to the feed server, one OffscreenCanvas per camera.
 let ws = null, url = null, retry = null, records = [];
-const canvases = {}, contexts = {};
+const canvases = {}, contexts = {}, newest = {};
 const connect = () => {
   if (!url) return;
   const me = (ws = new WebSocket(url));
@@ -204,6 +204,14 @@ const connect = () => {
     } catch (err) {
       return;  // not a picture: unanswered, so the server paces this camera by its timeout
     }
+    // Two decodes can be in flight (the server sends the next frame when an answer is late)
+    // and finish out of order: never draw over a newer capture. By capture time, not seq: a
+    // restarted vehicle counts from 0 again.
+    if (+capture <= (newest[cam] ?? -Infinity)) {
+      bitmap.close();  // unanswered: the newer frame's answer frees the camera's gate
+      return;
+    }
+    newest[cam] = +capture;
     const c = canvases[cam];
     if (c.width !== bitmap.width || c.height !== bitmap.height) {
       c.width = bitmap.width;
