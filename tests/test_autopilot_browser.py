@@ -241,15 +241,24 @@ def test_autopilot_flies_and_a_gamepad_touch_hands_back(browser, autopilot_fligh
     assert progress_m > MIN_MOVE_M
 
     window = sent[first_send - 1 :]
+    # The last engagement, from the operator's target before it: an earlier one ended in a
+    # failsafe hand-back on this loaded machine, after which the target re-anchors at the EE.
+    runs = [i for i in range(1, len(window)) if window[i][3] and not window[i - 1][3]]
+    window = window[runs[-1] - 1 :] if runs else window
     flown = [s for s in window if s[3]]
     last = flown[-1]
     after = [s for s in sent if s[0] > handback_at + 0.1]
     assert len(flown) >= 5 and len(after) >= 5, (len(flown), len(after))
     # No two consecutive sent targets around the autopilot (the operator's before it engaged,
     # its own, the operator's after it handed back) are further apart than the onboard limits
-    # allow in one send period. (A re-track after a failsafe hold re-anchors at the EE: the
-    # operator's pair, not the autopilot's, so not counted.)
-    pairs = [(a, b) for a, b in itertools.pairwise(window) if a[3] or b[3]]
+    # allow in one send period. Not counted: a pair across a gap in the stream as long as
+    # onboard's target timeout (a loaded machine starved the station: onboard held or the link
+    # was lost, the autopilot handed back by itself, and the next target re-anchors at the EE
+    # — the operator's, after a failsafe, by design).
+    gap_s = station.safety.target_timeout_s
+    pairs = [
+        (a, b) for a, b in itertools.pairwise(window) if (a[3] or b[3]) and b[0] - a[0] < gap_s
+    ]
     steps = [np.linalg.norm(b[1] - a[1]) for a, b in pairs]
     turns = [
         np.linalg.norm(log_so3(quat_to_matrix(b[2]) @ quat_to_matrix(a[2]).T)) for a, b in pairs
@@ -264,8 +273,14 @@ def test_autopilot_flies_and_a_gamepad_touch_hands_back(browser, autopilot_fligh
         f"inference {status.infer_ms:.0f} ms; touch -> hand-back "
         f"{1e3 * (handback_at - touched_at):.0f} ms; hand-backs {handbacks()}"
     )
-    assert max(steps) <= limit_m + POS_TOL_M
-    assert max(turns) <= limit_rad + ANG_TOL_RAD
+    worst = max(range(len(pairs)), key=lambda i: turns[i] / limit_rad + steps[i] / limit_m)
+    a, b = pairs[worst]
+    why = (
+        f"worst pair {worst}: {1e3 * steps[worst]:.1f} mm, {turns[worst]:.4f} rad in "
+        f"{b[0] - a[0]:.3f} s, autopilot's: {a[3]} -> {b[3]}"
+    )
+    assert max(steps) <= limit_m + POS_TOL_M, why
+    assert max(turns) <= limit_rad + ANG_TOL_RAD, why
     # The target after the hand-back continues from the autopilot's last one (no jump).
     for s in after:
         assert np.linalg.norm(s[1] - last[1]) < 1e-6

@@ -319,18 +319,20 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
         wait_for(button.is_disabled, 10, f"{label} disabled without the token")
     # Its view has no gizmo (only the controller's has): the same drag only turns its camera.
     # Few mouse moves: each re-renders two pages in software, 1-6 s a move on a 2-core VM.
-    _drag_arrow(watcher_page, View(watcher_page), target, GIZMO_SCALE, steps=6)
+    _drag_arrow(watcher_page, View(watcher_page), target, GIZMO_SCALE, steps=3)
     time.sleep(1.0)
     assert np.linalg.norm(np.array(w.state.ee_target_pos) - target) < 0.02, "watcher moved it"
     assert w.mode() is Mode.TRACKING
     _phase(t0, "the watch-only browser changed nothing")
 
     # Land (hold), then E-STOP from the watch-only browser.
+    t_land = time.monotonic()
     _hold(page, "Land (hold 1 s)")
     try:
-        wait_for(lambda: w.mode() is Mode.LAND, 10, "LAND after the hold")
+        # Seen, not read now: on a loaded machine the page's mouse-up came back after the
+        # vehicle had landed (the page said "landed: rotors stopped", the mode DISARMED).
+        wait_for(lambda: Mode.LAND in w.modes_since(t_land), 10, "LAND after the hold")
     except AssertionError:
-        # Seen twice after the watch-only phase, cause not found yet: what the page showed.
         _shot(page, "land_not_taken")
         box = page.get_by_role("button", name="Land (hold 1 s)", exact=True).bounding_box()
         raise AssertionError(

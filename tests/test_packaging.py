@@ -5,29 +5,25 @@ import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 PIP = [sys.executable, "-m", "pip"]
 ONBOARD = [sys.executable, "-m", "flyinghand.onboard.cli"]
 
 
-def test_wheel_installs_under_the_flyinghand_namespace(tmp_path):
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
     subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            "--no-deps",
-            "--no-build-isolation",
-            "-q",
-            "-w",
-            str(tmp_path),
-            str(ROOT),
-        ],
+        [*PIP, "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out), str(ROOT)],
         check=True,
         timeout=300,
     )
-    wheel = next(tmp_path.glob("flyinghand-*.whl"))
+    return next(out.glob("flyinghand-*.whl"))
+
+
+def test_wheel_installs_under_the_flyinghand_namespace(wheel, tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     for required in (
         "flyinghand/shared/vehicle.toml",
@@ -95,16 +91,10 @@ sys.meta_path.insert(0, Block())
 
 
 def test_the_vehicle_runs_from_the_wheel_without_torch_or_the_ground_station(
-    tmp_path, free_port
+    wheel, tmp_path, free_port
 ):
     """``pip install flyinghand`` without extras is a flight computer's install: the onboard
     entry point must not import torch, matplotlib, viser or any ground-station module."""
-    subprocess.run(
-        [*PIP, "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(ROOT)],
-        check=True,
-        timeout=300,
-    )
-    wheel = next(tmp_path.glob("flyinghand-*.whl"))
     entry = zipfile.ZipFile(wheel).read(
         f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info/entry_points.txt"
     )

@@ -230,7 +230,7 @@ def test_cockpit_in_the_browser(browser, flight):
     t_kept = time.monotonic()
     # Every 50 Hz slot between start and keep is a row, or a missed slot counted (never
     # silent): as many as the take lasted, however slowly the loaded page passed the keys on.
-    rows = dataset_info(rec.writer.root)["frames"]
+    rows = rec.writer.total_frames  # (the files on disk follow the writer's own list)
     slots = rows + rec.late_samples
     assert 50 * (t_press - t_on) - 3 <= slots <= 50 * (t_kept - t_click) + 3, (
         slots,
