@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import wait_for
-from flyinghand.shared.messages import Mode
+from flyinghand.shared.messages import Mode, StatusCode
 from flyinghand.webui.browser import CHROMIUM, launch_chromium
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
@@ -310,6 +310,7 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
     _phase(t0, "dragged, the EE followed")
 
     # A second browser without the token watches: it changes nothing, but it can e-stop.
+    t_watch, statuses_at_watch = time.monotonic(), w.link.status_total
     watcher_page = browser.new_context(viewport=VIEWPORT).new_page()
     watcher_page.goto(s.url.split("?")[0])
     watcher_page.get_by_text("watch-only").first.wait_for(timeout=60_000)
@@ -322,7 +323,17 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
     _drag_arrow(watcher_page, View(watcher_page), target, GIZMO_SCALE, steps=3)
     time.sleep(1.0)
     assert np.linalg.norm(np.array(w.state.ee_target_pos) - target) < 0.02, "watcher moved it"
-    assert w.mode() is Mode.TRACKING
+    # No command from it: the vehicle tracks, or it holds by its own failsafe (a second page
+    # rendering in software beside a busy core starved the station for over a second once:
+    # "target_stale", never a command of the watcher's).
+    modes = w.modes_since(t_watch)
+    assert modes <= {Mode.TRACKING, Mode.HOLD}, modes
+    n_new = w.link.status_total - statuses_at_watch
+    new = list(w.link.statuses)[-n_new:] if n_new else []
+    answered = [st for st in new if st.ref_key == w.link.keys.mode_cmd]
+    assert answered == [], [(st.code, st.reason) for st in answered]  # no mode command at all
+    if Mode.HOLD in modes:
+        assert StatusCode.TARGET_STALE in {st.code for st in new}, [st.code for st in new]
     _phase(t0, "the watch-only browser changed nothing")
 
     # Land (hold), then E-STOP from the watch-only browser.
