@@ -236,7 +236,9 @@ def test_autopilot_flies_and_a_gamepad_touch_hands_back(browser, autopilot_fligh
             break
     assert handbacks()[-1] == "handback: gamepad", handbacks()
     assert not ap.engaged
-    assert handback_at - touched_at < 1.0  # one page poll + one websocket message, loaded
+    # One page poll + one websocket message; beside a busy core the page took 1.28 s once
+    # (CI run 6): prompt, not a speed figure (that is bench latency's business).
+    assert handback_at - touched_at < 3.0
     time.sleep(1.0)  # the operator's target, untouched, stays where the autopilot left it
     assert progress_m > MIN_MOVE_M
 
