@@ -54,8 +54,9 @@ class Lockstep:
         )
 
     def submit(self, command: msg.EETarget | msg.ModeCommand) -> None:
-        key = self.service.keys.ee_target if isinstance(command, msg.EETarget) else None
-        self.service.submit(key or self.service.keys.mode_cmd, msg.encode(command))
+        keys = self.service.keys
+        key = keys.ee_target if isinstance(command, msg.EETarget) else keys.mode_cmd
+        self.service.submit(key, msg.encode(command))
 
     def tick(self) -> TickRecord:
         return self.service.tick()
