@@ -58,13 +58,11 @@ class BaselineController(Controller):
         self._i_vel = np.zeros(3)
         self._i_rate = np.zeros(3)
         self._i_ee = np.zeros(3)
-        self._theta_ik = np.array(params.arm.theta_default)
 
     def reset(self, estimate: StateEstimate) -> None:
         self._i_vel[:] = 0
         self._i_rate[:] = 0
         self._i_ee[:] = 0
-        self._theta_ik = estimate.theta.copy()
 
     def base_reference(self, reference: Reference) -> tuple[Array, Array]:
         """Level base pose (p, R) that places the EE on target with the arm at theta_ref."""
@@ -113,11 +111,15 @@ class BaselineController(Controller):
         dist = float(np.linalg.norm(offset))
         if dist > g.arm_correction_limit:
             T_BE[:3, 3] = p_nominal + offset * (g.arm_correction_limit / dist)
-        self._theta_ik = solve_ik(
-            self.params.arm, T_BE, self._theta_ik, theta_ref=reference.theta_ref, iterations=3
+        # Solved from theta_ref each tick, not warm-started from the last solution: near the
+        # straight (stowed) arm a target has an elbow-up and an elbow-down solution a few tenths
+        # of a radian apart, and a warm start that slipped onto the other one followed it to the
+        # joint limits while theta_ref unfolded (the EE 0.9 m off, the base thrown).
+        theta_cmd = solve_ik(
+            self.params.arm, T_BE, reference.theta_ref, theta_ref=reference.theta_ref, iterations=3
         )
         return ControlOutput(
             wrench=np.concatenate([force_B, torque_B]),
-            theta_cmd=self._theta_ik.copy(),
+            theta_cmd=theta_cmd,
             predicted_ee=reference.ee_pos[None, :].copy(),
         )

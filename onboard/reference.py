@@ -23,6 +23,15 @@ class Goal:
     theta_ref: Array
 
 
+def joint_step(delta: np.ndarray, max_step: float) -> np.ndarray:
+    """``delta`` shortened so that no joint moves more than ``max_step``, all joints in
+    proportion: the posture moves along the straight line to its goal. Clipping each joint on
+    its own moved the shortest first, and the unfold from stow to default dipped the EE 0.45 m
+    below the base on the way (an arm link touched the floor after a low 'hold')."""
+    largest = float(np.abs(delta).max()) if delta.size else 0.0
+    return delta if largest <= max_step else delta * (max_step / largest)
+
+
 class ReferenceShaper:
     def __init__(
         self, *, max_speed: float, max_ang_speed: float, max_joint_speed: float = 0.5
@@ -43,8 +52,9 @@ class ReferenceShaper:
         pos, R, slowed = step_toward(
             cur.ee_pos, cur.ee_R, ee.pos, ee.R, self.max_speed * dt, self.max_ang_speed * dt
         )
-        jstep = self.max_joint_speed * dt
-        theta = cur.theta_ref + np.clip(goal.theta_ref - cur.theta_ref, -jstep, jstep)
+        theta = cur.theta_ref + joint_step(
+            goal.theta_ref - cur.theta_ref, self.max_joint_speed * dt
+        )
         # Reference velocity, for look-ahead: the shaped motion smoothed over ~0.1 s (target
         # streams jitter). A goal the limiter has to slow down is a jump, not a path: no
         # look-ahead then, or the controller would aim past the goal.

@@ -35,7 +35,7 @@ from flyinghand.onboard.controller import Controller, ControlOutput, Reference
 from flyinghand.onboard.estimator import StateEstimate, estimate_state
 from flyinghand.onboard.inbox import MODE_CAPACITY, TARGET_CAPACITY, Inbox, RejectionLimiter
 from flyinghand.onboard.outbox import Outbox
-from flyinghand.onboard.reference import Goal, ReferenceShaper
+from flyinghand.onboard.reference import Goal, ReferenceShaper, joint_step
 from flyinghand.onboard.safety import (
     AIRBORNE_M,
     FLYING,
@@ -71,7 +71,13 @@ UNFOLDED_RAD = 0.05
 SETTLED_RAD = 0.15
 """the arm itself this close,"""
 SETTLED_M = 0.1
-"""and the EE this close to its reference."""
+"""the EE this close to its reference,"""
+STEADY_RATE = 0.4
+STEADY_SPEED = 0.3
+STEADY_S = 0.3
+"""and the base steady (body rate under STEADY_RATE rad/s, speed under STEADY_SPEED m/s) for
+STEADY_S: the whole-body MPC taking over a base still pitching at 1 rad/s from the PID's
+take-off tipped it 25-38 deg within 0.3 s and flew it 3 m off (network-fault bench)."""
 TRACK_PENDING_S = 10.0
 """A 'track' waits this long for the take-off to complete, then is dropped with the reason."""
 ANSWERED = (
@@ -221,6 +227,8 @@ class OnboardService:
         """The device fault the vehicle is holding or landing on, while it lasts."""
         self._faults_said: set[tuple[str, str]] = set()
         self._touchdown_since: float | None = None
+        self._unsteady_at = -math.inf
+        """When the base last turned or moved faster than steady (``takeoff_left``)."""
         self._hover_base: tuple[np.ndarray, np.ndarray] | None = None
         self._hover_theta: np.ndarray | None = None
         self._track_pending = False
@@ -334,6 +342,11 @@ class OnboardService:
         # Device faults first: a command this tick is judged against the devices as they are.
         changed = self._device_faults(est, statuses)
         self._drain_inbox(now, est, statuses)
+        if (
+            float(np.linalg.norm(est.base_ang_vel)) > STEADY_RATE
+            or float(np.linalg.norm(est.base_lin_vel)) > STEADY_SPEED
+        ):
+            self._unsteady_at = now
         if not changed:
             self._failsafes(now, est, statuses)
             self._finish_takeoff(now, est, statuses)
@@ -468,7 +481,7 @@ class OnboardService:
                 ref=cmd,
             )
             return
-        if cmd.request in ("hold", "track") and (left := self.takeoff_left(est)):
+        if cmd.request in ("hold", "track") and (left := self.takeoff_left(est, now)):
             # Holding or tracking the EE from mid-take-off (arm still stowed) sent the whole-body
             # MPC metres off and into the floor (a re-take-off after a link-loss landing): HOVER
             # keeps holding the base, and a 'track' waits for the take-off to complete.
@@ -559,7 +572,7 @@ class OnboardService:
         if prev is not mode:
             log.info("mode %s -> %s (%s)", prev.value, mode.value, reason)
 
-    def takeoff_left(self, est: StateEstimate) -> str:
+    def takeoff_left(self, est: StateEstimate, now: float) -> str:
         """What a HOVER take-off still has to do ("" once hovering, and in any other mode): the
         base climbs to its hover height, then the arm's reference unfolds to its default."""
         if self.mode is not Mode.HOVER or self._hover_base is None:
@@ -579,13 +592,17 @@ class OnboardService:
         ee_off = float(np.linalg.norm(est.ee_pos - cur.ee_pos))
         if ee_off > SETTLED_M:
             return f"EE settling: {ee_off:.2f} m off its reference"
+        if now - self._unsteady_at < STEADY_S:
+            rate = float(np.linalg.norm(est.base_ang_vel))
+            speed = float(np.linalg.norm(est.base_lin_vel))
+            return f"base settling: {rate:.2f} rad/s, {speed:.2f} m/s"
         return ""
 
     def _finish_takeoff(self, now: float, est: StateEstimate, statuses: list[msg.Status]) -> None:
         """A 'track' taken during the take-off: TRACKING once it is over, with a fresh target."""
         if not self._track_pending:
             return
-        if left := self.takeoff_left(est):
+        if left := self.takeoff_left(est, now):
             if now - self._track_pending_since > TRACK_PENDING_S:
                 self._track_pending = False
                 self._status(
@@ -712,8 +729,9 @@ class OnboardService:
         cur = self.shaper.current
         if cur is None:
             return theta_goal
-        jstep = self.shaper.max_joint_speed * dt
-        return cur.theta_ref + np.clip(theta_goal - cur.theta_ref, -jstep, jstep)
+        return cur.theta_ref + joint_step(
+            theta_goal - cur.theta_ref, self.shaper.max_joint_speed * dt
+        )
 
     def _goal_from_base(self, base_p: Array, base_R: Array, theta: Array) -> Goal:
         T = arm_fk(self.params.arm, theta)

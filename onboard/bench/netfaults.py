@@ -53,6 +53,11 @@ DELAYS_MS = (0, 50, 100, 200, 300)
 LOSS_PCT = (0, 2, 5, 10)
 
 
+def _tilt_deg(quat) -> float:
+    _, x, y, _ = quat  # (w, x, y, z); body z in world has z component 1 - 2 (x² + y²)
+    return float(np.degrees(np.arccos(np.clip(1 - 2 * (x * x + y * y), -1.0, 1.0))))
+
+
 @dataclass(frozen=True)
 class Seen:
     t: float
@@ -61,6 +66,9 @@ class Seen:
     ee: np.ndarray
     ee_target: np.ndarray
     ack: int
+    base: np.ndarray
+    tilt_deg: float
+    """Angle between the body's z axis and the world's: how far from upright."""
 
 
 class Watch:
@@ -88,6 +96,8 @@ class Watch:
                 np.array(s.ee_pos),
                 np.array(s.ee_target_pos),
                 s.target_ack_seq,
+                np.array(s.base_pos),
+                _tilt_deg(s.base_quat),
             )
         )
 
@@ -119,12 +129,25 @@ class Watch:
         out, prev = [], None
         for s in self.states:
             if s.t >= since and s.mode is not prev:
-                out.append(f"{s.t - since:.2f} s {s.mode.value}")
+                at = ",".join(f"{v:.2f}" for v in s.base)
+                out.append(f"{s.t - since:.2f} s {s.mode.value} (base {at}, {s.tilt_deg:.0f}°)")
             prev = s.mode
         return ", ".join(out)
 
     def first(self, pred, after: float, before: float = float("inf")) -> Seen | None:
         return next((s for s in self.states if after <= s.t < before and pred(s)), None)
+
+    def save(self, path: Path) -> None:
+        """Every state seen, for a look afterwards (``np.load``): where a run went wrong."""
+        np.savez_compressed(
+            path,
+            t=np.array([s.t for s in self.states]),
+            mode=np.array([s.mode.value for s in self.states]),
+            base=np.array([s.base for s in self.states]).reshape(-1, 3),
+            tilt_deg=np.array([s.tilt_deg for s in self.states]),
+            ee=np.array([s.ee for s in self.states]).reshape(-1, 3),
+            ee_target=np.array([s.ee_target for s in self.states]).reshape(-1, 3),
+        )
 
     def close(self) -> None:
         self.session.close()
@@ -227,13 +250,13 @@ def run_partitions(
     budget = sum(plan) + 30.0 * len(plan) + 60.0
     with faulted_flight(link, out_dir, "partition", seconds=budget, circle=False) as f:
         not_recovered = 0
-        t_start = time.time()
         for length in plan:
             try:
                 wait_until(lambda: f.tracking_for(2.0), 40, "TRACKING again after the last cut")
             except TimeoutError:
                 not_recovered += 1
-                print(f"partition: not tracking 40 s after a cut: {f.watch.transitions(t_start)}")
+                t_fail = time.time() - 60
+                print(f"partition: not tracking 40 s after a cut: {f.watch.transitions(t_fail)}")
                 if not_recovered >= 2:  # stuck: the figures so far, not 40 s per cut left
                     print(f"partition: stopped after {len(done)} of {len(plan)} cuts")
                     break
@@ -249,10 +272,12 @@ def run_partitions(
             wait_until(lambda: f.tracking_for(1.0), 40, "TRACKING after the last cut")
         except TimeoutError:
             not_recovered += 1
-            print(f"partition: not tracking after the last cut: {f.watch.transitions(t_start)}")
+            since = time.time() - 60
+            print(f"partition: not tracking after the last cut: {f.watch.transitions(since)}")
         pilot = f.finish()
         alive = f.proc.poll() is None
         watch = f.watch
+        watch.save(out_dir / "states-partition.npz")
     holds, lands, to_state, to_target = [], [], {"short": [], "long": []}, {"short": [], "long": []}
     missed = {"hold": 0, "land": 0, "reconnect": 0}
     for (t_cut, t_heal, ack), length in zip(done, plan, strict=False):
