@@ -1,24 +1,37 @@
-# docker compose -f docker/compose.yaml up                  # twin + ground station UI
-# docker compose -f docker/compose.yaml --profile demos run demos   # scripted demos to ./data
-# The onboard twin listens on Zenoh port 7447 inside the compose network; the ground station
-# connects to it and serves the UI on 127.0.0.1:8080 (the token is printed in its log).
+# The simulated vehicle and its ground station, each in its own container:
+#   docker compose -f docker/compose.yaml up --build        # then open the URL in ground's log
+#   docker compose -f docker/compose.yaml --profile test run --rm test    # fly it: arm..land
+#   docker compose -f docker/compose.yaml --profile demos run --rm demos  # scripted demos
+# Ports are published on 127.0.0.1 only. Without bridges (CI): docker/compose.host.yaml instead.
+x-build: &build
+  context: ..
+  dockerfile: docker/Dockerfile
+  args:
+    BASE: ${FLYINGHAND_BASE_IMAGE:-python:3.11-slim-bookworm}
+
 services:
   onboard:
-    build: { context: .., dockerfile: docker/Dockerfile }
-    entrypoint: ["flyinghand-onboard"]
-    command: ["--backend", "twin", "--clock", "realtime", "--listen", "tcp/0.0.0.0:7447"]
+    image: flyinghand/onboard
+    build: { <<: *build, target: onboard }
+    command: ["--backend", "twin", "--clock", "realtime", "--listen", "tcp/0.0.0.0:7447", "--camera-nice", "10"]
     ports: ["127.0.0.1:7447:7447"]
-    healthcheck:
-      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]
-      interval: 5s
-      retries: 12
   ground:
-    build: { context: .., dockerfile: docker/Dockerfile }
+    image: flyinghand/ground
+    build: { <<: *build, target: ground }
     command: ["ground", "--connect", "tcp/onboard:7447", "--host", "0.0.0.0", "--port", "8080"]
     ports: ["127.0.0.1:8080:8080", "127.0.0.1:8081:8081"]  # the UI, its camera feeds
     depends_on: { onboard: { condition: service_healthy } }
+  test:
+    profiles: ["test"]
+    image: flyinghand/ground
+    entrypoint: ["python", "-m", "flyinghand.groundstation.flightcheck"]
+    command: ["--connect", "tcp/onboard:7447", "--track-s", "10", "--min-rate-hz", "90"]
+    depends_on: { onboard: { condition: service_healthy } }
   demos:
     profiles: ["demos"]
-    build: { context: .., dockerfile: docker/Dockerfile }
+    image: flyinghand/ground
     command: ["demos", "--task", "pick_and_place", "--episodes", "50", "--out", "/data/pick_and_place"]
-    volumes: ["../data:/data"]
+    volumes: ["data:/data"]
+
+volumes:
+  data: {}

@@ -445,6 +445,15 @@ needs (``shared/extras.py``)."""
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:  # before the parser, whose commands' options come from the station's modules
+        require("ground", "flyinghand (the ground station's command)")
+    except MissingExtra as exc:
+        print(
+            f"flyinghand: error: {exc} (the vehicle's own command, flyinghand-onboard, needs "
+            "none of it)",
+            file=sys.stderr,
+        )
+        return 2
     args = _parser().parse_args(argv)
     name = args.command if args.command != "bench" else f"bench {args.bench}"
     target, extra = COMMANDS[name]

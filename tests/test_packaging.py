@@ -81,7 +81,7 @@ def test_wheel_installs_under_the_flyinghand_namespace(wheel, tmp_path):
 BLOCKER = """
 import importlib.abc, sys
 BLOCKED = ("torch", "matplotlib", "viser", "playwright", "flyinghand.groundstation",
-           "flyinghand.webui")
+           "flyinghand.webui", "rerun", "sdl2", "pyarrow", "av", "tqdm", "websockets")
 class Block(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         if name in BLOCKED or name.startswith(tuple(b + "." for b in BLOCKED)):
@@ -141,3 +141,26 @@ def test_the_vehicle_runs_from_the_wheel_without_torch_or_the_ground_station(
             text=True,
         ).stdout
     )
+
+
+def test_the_station_command_without_its_extra_names_the_install(tmp_path):
+    """The vehicle's install (no ``[ground]``): ``flyinghand`` says what to install, exit 2."""
+    blocker = tmp_path / "blocker"
+    blocker.mkdir()
+    (blocker / "sitecustomize.py").write_text(
+        BLOCKER.replace('"flyinghand.groundstation",', "").replace('"flyinghand.webui", ', "")
+    )
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import sys; from flyinghand.groundstation.cli import main; sys.exit(main(['sim']))",
+        ],
+        env={"PYTHONPATH": str(blocker), "PATH": "/usr/bin:/bin", "HOME": str(Path.home())},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "pip install 'flyinghand[ground]'" in r.stderr
+    assert "flyinghand-onboard, needs none of it" in r.stderr
