@@ -36,8 +36,16 @@ def _wait(link: VehicleLink, done: Callable[[], bool], seconds: float, what: str
         if done():
             return
         time.sleep(PERIOD_S)
-    mode = link.state.latest.mode.value if link.state.latest else "no state"
-    raise CheckFailed(f"{what}: not within {seconds:.0f} s (vehicle {mode})")
+    raise CheckFailed(f"{what}: not within {seconds:.0f} s ({_seen(link)})")
+
+
+def _seen(link: VehicleLink) -> str:
+    """The vehicle's mode, or how long it has been silent."""
+    if link.state.latest is None:
+        return "no vehicle state"
+    age = time.monotonic() - link.state.arrivals[-1]
+    mode = link.state.latest.mode.value
+    return f"vehicle {mode}" if age <= 0.5 else f"no vehicle state for {age:.1f} s, last {mode}"
 
 
 def fly_check(link: VehicleLink, *, track_s: float = 10.0) -> dict[str, float | str]:
@@ -53,8 +61,7 @@ def fly_check(link: VehicleLink, *, track_s: float = 10.0) -> dict[str, float | 
     asked = 0.0
     while link.state.latest.mode is not Mode.TRACKING:
         if time.monotonic() - t0 > 25:
-            mode = link.state.latest.mode.value
-            raise CheckFailed(f"TRACKING after the take-off: vehicle {mode}")
+            raise CheckFailed(f"TRACKING after the take-off: {_seen(link)}")
         link.send_target(tuple(link.state.latest.ee_target_pos))
         if time.monotonic() - asked > 1.0:
             link.send_mode("track")
@@ -69,8 +76,8 @@ def fly_check(link: VehicleLink, *, track_s: float = 10.0) -> dict[str, float | 
         goal = center + CIRCLE_RADIUS_M * np.array([math.sin(a), 1 - math.cos(a), 0.0])
         link.send_target(tuple(float(v) for v in goal))
         s = link.state.latest
-        if s.mode is not Mode.TRACKING:
-            raise CheckFailed(f"tracking the circle: the vehicle went to {s.mode.value}")
+        if s.mode is not Mode.TRACKING or time.monotonic() - link.state.arrivals[-1] > 0.5:
+            raise CheckFailed(f"tracking the circle: {_seen(link)}")
         errors.append(float(np.linalg.norm(np.array(s.ee_pos) - np.array(s.ee_target_pos))))
         time.sleep(PERIOD_S)
     figures["state_rate_hz"] = (link.state.count - n0) / track_s
