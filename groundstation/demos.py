@@ -23,10 +23,11 @@ from flyinghand.groundstation.dataset.layout import ImageFormat
 from flyinghand.groundstation.dataset.writer import DatasetWriter
 from flyinghand.groundstation.episode import EpisodeResult, run_episode
 from flyinghand.groundstation.pilots import scripted_pilot
-from flyinghand.groundstation.recorder import FPS, SOLVER_OK, VECTORS, camera_features, frame_values
+from flyinghand.groundstation.recorder import FPS, VECTORS, camera_features, frame_values
 from flyinghand.onboard.controllers import ControllerName
 from flyinghand.onboard.twin.tasks import make_task
 from flyinghand.shared.benchreport import report
+from flyinghand.shared.messages import solve_accepted
 from flyinghand.shared.vehicle import VehicleParams, load_vehicle_params
 
 
@@ -77,7 +78,7 @@ def record_demo(
             cmd,
             state,
             solve_ms=np.nan if out is None else out.lin_ms + out.qp_ms,
-            mpc_ok=out is not None and out.status in SOLVER_OK,
+            mpc_ok=out is not None and solve_accepted(out.status),
             l1_wrench=[np.nan] * 6 if out is None else out.l1_wrench,
             latency_ms=0.0,  # in-process: no link
         )

@@ -92,9 +92,6 @@ def frame_values(
     }
 
 
-SOLVER_OK = ("", "ok", "success")
-
-
 class RecorderError(RuntimeError):
     pass
 
@@ -295,7 +292,7 @@ class EpisodeRecording:
             cmd,
             state,
             solve_ms=tel.solve_ms if tel else np.nan,
-            mpc_ok=tel is not None and tel.solver_status in SOLVER_OK,
+            mpc_ok=tel is not None and msg.solve_accepted(tel.solver_status),
             l1_wrench=tel.l1_wrench if tel else [np.nan] * 6,
             latency_ms=lat[-1] if lat else np.nan,
         )

@@ -124,6 +124,17 @@ class VehicleState(_Message, frozen=True, kw_only=True):
     """The station that holds command authority ("" when none does)."""
 
 
+FALLBACK = "fallback:"
+"""``Telemetry.solver_status`` of a solve the controller refused (``fallback:<why>``: it applied
+its previous plan instead); any other status is a solve it accepted ("max_iter" included: a
+real-time iteration stops at its fixed count)."""
+
+
+def solve_accepted(status: str) -> bool:
+    """Whether the controller flew this tick's solve (``Telemetry.solver_status``)."""
+    return not status.startswith(FALLBACK)
+
+
 class Telemetry(_Message, frozen=True, kw_only=True):
     controller: str
     mode: Mode

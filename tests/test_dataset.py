@@ -57,6 +57,7 @@ def test_round_trip(tmp_path):
     _, second = record(tmp_path, 1, 20, task="rotate_valve", writer=w)
     assert (first, second) == (0, 1)
     assert check_dataset(tmp_path) == []
+    assert not (tmp_path / ".staging").exists()  # a clean run leaves no staging behind
     info = dataset_info(tmp_path)
     assert (info["episodes"], info["frames"], info["tasks"]) == (
         2, 50, ["peg_in_hole", "rotate_valve"],
@@ -83,7 +84,7 @@ def test_discard_and_rerecord_leave_no_trace(tmp_path):
     assert index == 1  # the discarded take did not use up an episode index
     assert check_dataset(tmp_path) == []
     assert dataset_info(tmp_path)["frames"] == 25
-    assert not (tmp_path / ".staging").exists() or not any((tmp_path / ".staging").iterdir())
+    assert not (tmp_path / ".staging").exists()
     t = pq.read_table(data_path(tmp_path, 1))
     assert np.allclose(
         t.column("observation.state").to_pylist()[0], frame_values(1, 0)["observation.state"]
@@ -115,7 +116,7 @@ def test_sigkill_mid_episode_keeps_earlier_episodes_and_reopens(tmp_path):
     assert index == 2
     assert check_dataset(root) == []
     assert dataset_info(root)["frames"] == 40 + 40 + 12
-    assert not any((root / ".staging").iterdir())
+    assert not (root / ".staging").exists()
 
 
 def test_reopen_refuses_other_features(tmp_path):

@@ -36,6 +36,12 @@ def test_a_demo_is_kept_whole_with_its_scene(demo):
     scene = json.loads(next(e for e in events if e["kind"] == "scene")["detail"])
     assert scene["task"] == "peg_in_hole" and scene["seed"] == 1
     assert any(e["kind"] == "end" and e["detail"] == "success" for e in events)
+    # The MPC's "max_iter" (its fixed real-time iteration count) is an accepted solve: mpc.ok
+    # was 0.0 in every recorded frame while the MPC flew fine.
+    table = pq.read_table(data_path(out, 0))
+    ok = np.concatenate(table.column("mpc.ok").to_numpy(zero_copy_only=False))
+    solve_ms = np.concatenate(table.column("mpc.solve_ms").to_numpy(zero_copy_only=False))
+    assert ok.mean() == 1.0 and (solve_ms > 0).all()
 
 
 def test_the_action_is_the_command_not_the_measured_pose(demo):

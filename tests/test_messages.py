@@ -85,3 +85,12 @@ def test_transport_defaults_are_safe_and_bad_endpoints_named():
         zenoh_config(TransportConfig(listen=("127.0.0.1:7447",)))
     with pytest.raises(TransportConfigError, match="client mode needs"):
         zenoh_config(TransportConfig(mode="client"))
+
+
+def test_a_solve_is_accepted_unless_the_controller_fell_back():
+    from flyinghand.shared.messages import FALLBACK, solve_accepted
+
+    for status in ("", "ok", "success", "max_iter"):  # max_iter: RTI's fixed iteration count
+        assert solve_accepted(status), status
+    assert not solve_accepted(f"{FALLBACK}max_iter")
+    assert not solve_accepted(f"{FALLBACK}error_3")

@@ -67,6 +67,14 @@ def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
     tmp.replace(path)
 
 
+def _unstage(staging: Path) -> None:
+    """Remove an episode's staging folder, and ``.staging/`` with it once empty: a clean run
+    leaves nothing of it in the dataset."""
+    shutil.rmtree(staging, ignore_errors=True)
+    with contextlib.suppress(OSError):  # another episode's staging is still there
+        staging.parent.rmdir()
+
+
 @dataclass
 class Event:
     t: float
@@ -135,7 +143,7 @@ class EpisodeRecorder:
                     )
             return self.writer._commit(self, success)
         except BaseException:
-            shutil.rmtree(self.staging, ignore_errors=True)
+            _unstage(self.staging)
             raise
 
     def discard(self) -> None:
@@ -146,7 +154,7 @@ class EpisodeRecorder:
         for enc in self.encoders.values():
             with contextlib.suppress(Exception):  # a broken take is being thrown away anyway
                 enc.abort()
-        shutil.rmtree(self.staging, ignore_errors=True)
+        _unstage(self.staging)
         self.writer._active = None
 
 
@@ -295,7 +303,7 @@ class DatasetWriter:
             dst = video_path(self.root, c.key, index)
             dst.parent.mkdir(parents=True, exist_ok=True)
             (ep.staging / f"{c.key}.mp4").replace(dst)
-        shutil.rmtree(ep.staging, ignore_errors=True)
+        _unstage(ep.staging)
         self.episodes.append(row)
         self._write_meta()
         self._active = None

@@ -10,6 +10,7 @@ import os
 import numpy as np
 from flyinghand.onboard.bench.flight import TRAJECTORIES, fly
 from flyinghand.shared.benchreport import percentiles, report
+from flyinghand.shared.messages import solve_accepted
 from flyinghand.shared.vehicle import load_vehicle_params
 
 ACADOS_MEDIAN_MS = 1.11
@@ -52,7 +53,7 @@ def run_bench_mpc(args: argparse.Namespace) -> int:
         **percentiles(lin, "linearisation", "ms"),
         **percentiles(qp, "qp", "ms"),
         "qp_iterations_mean": float(np.mean(iters)),
-        "fallbacks": sum(s.startswith("fallback") for s in statuses),
+        "fallbacks": sum(not solve_accepted(s) for s in statuses),
         "ee_rmse_cm": flight.rmse * 100,
         "ratio_to_acados_median": float(np.median(solve)) / ACADOS_MEDIAN_MS,
         "ratio_to_acados_p99": float(np.percentile(solve, 99)) / ACADOS_P99_MS,

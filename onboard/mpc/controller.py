@@ -15,6 +15,7 @@ from flyinghand.onboard.mpc.model import NU, NX
 from flyinghand.onboard.mpc.ocp import N_WALLS, NR, P
 from flyinghand.onboard.mpc.solver import RTISolver
 from flyinghand.shared.kinematics import arm_mass_moment
+from flyinghand.shared.messages import FALLBACK
 from flyinghand.shared.rotations import cross3, matrix_to_quat
 from flyinghand.shared.vehicle import GRAVITY, VehicleParams
 
@@ -119,7 +120,7 @@ class MPCController(Controller):
             self.solver.ubar[:] = u_prev
             self.solver.xbar[:] = x_prev
             u = u_prev[0].copy()
-            status = f"fallback:{result.name}"
+            status = f"{FALLBACK}{result.name}"
             if self._failures >= self.config.max_failures:
                 self.reset(estimate)
         else:
