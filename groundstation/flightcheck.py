@@ -20,6 +20,7 @@ import numpy as np
 from flyinghand.groundstation.link import VehicleLink
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.transport import TransportConfig, TransportConfigError
+from flyinghand.shared.waiting import wait_until
 
 PERIOD_S = 0.02
 CIRCLE_RADIUS_M = 0.15
@@ -31,12 +32,10 @@ class CheckFailed(RuntimeError):
 
 
 def _wait(link: VehicleLink, done: Callable[[], bool], seconds: float, what: str) -> None:
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:  # bounded by ``seconds``
-        if done():
-            return
-        time.sleep(PERIOD_S)
-    raise CheckFailed(f"{what}: not within {seconds:.0f} s ({_seen(link)})")
+    try:
+        wait_until(done, seconds, what, interval=PERIOD_S)
+    except TimeoutError:
+        raise CheckFailed(f"{what}: not within {seconds:.0f} s ({_seen(link)})") from None
 
 
 def _seen(link: VehicleLink) -> str:

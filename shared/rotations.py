@@ -52,6 +52,11 @@ def quat_to_matrix(q: Array) -> Array:
     )
 
 
+def tilt_deg(R: Array) -> float:
+    """Angle between the body's z axis (R's third column) and the world's: 0 upright."""
+    return float(np.degrees(np.arccos(np.clip(R[2, 2], -1.0, 1.0))))
+
+
 def matrix_to_quat(R: Array) -> Array:
     """Rotation matrix -> unit quaternion with w >= 0 (Shepperd's method)."""
     m = np.asarray(R, dtype=float)

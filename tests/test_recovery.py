@@ -13,6 +13,7 @@ from flyinghand.onboard.service import STEADY_RATE, STEADY_SPEED
 from flyinghand.onboard.stack import StackConfig, build_stack
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.pose import EEPose
+from flyinghand.shared.rotations import tilt_deg
 
 
 def test_joint_step_moves_all_joints_in_proportion():
@@ -22,12 +23,6 @@ def test_joint_step_moves_all_joints_in_proportion():
     assert step / np.linalg.norm(step) == pytest.approx(delta / np.linalg.norm(delta))
     small = np.array([0.001, -0.002, 0.0, 0.0])
     assert joint_step(small, 0.012) is small
-
-
-def _tilt_deg(twin) -> float:
-    plant = twin.plant
-    R = plant.data.xmat[plant._base_body].reshape(3, 3)
-    return float(np.degrees(np.arccos(np.clip(R[2, 2], -1.0, 1.0))))
 
 
 @pytest.mark.parametrize("seed", [3])
@@ -89,7 +84,9 @@ def test_cuts_with_an_operator_recovering_never_tip_or_crash_the_vehicle(params,
         t += dt
         if before is Mode.HOVER and rec.mode is Mode.TRACKING:
             takeoffs.append(rec.estimate)
-        worst_tilt = max(worst_tilt, _tilt_deg(twin))
+        plant = twin.plant
+        R = plant.data.xmat[plant._base_body].reshape(3, 3)
+        worst_tilt = max(worst_tilt, tilt_deg(R))
         assert not twin.crashed(), f"{twin.plant.crash_reason()} at t = {t:.2f} s in {rec.mode}"
         assert worst_tilt < 15.0, f"tilted {worst_tilt:.0f} deg at t = {t:.2f} s in {rec.mode}"
     assert cuts == 3 and svc.mode is Mode.TRACKING, (cuts, svc.mode, t)

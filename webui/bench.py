@@ -34,6 +34,7 @@ import msgspec
 import numpy as np
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.messages import Mode
+from flyinghand.shared.waiting import wait_until
 from flyinghand.webui.gizmo import owner_scope
 from flyinghand.webui.station import CAMERAS
 
@@ -43,18 +44,12 @@ _SEND = """([p, owner]) => { const t = performance.timeOrigin + performance.now(
   return t; }"""
 
 
+POLL_S = 0.001
+"""Waits poll every millisecond: they stand between the latencies this bench measures."""
+
 # The viewer's WebGL canvas (the only large one) hidden: what the software renderer costs.
 _HIDE_3D = """() => document.querySelectorAll("canvas").forEach((c) => {
   if (c.width > 300) c.parentElement.style.display = "none"; })"""
-
-
-def _wait(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.001)
-    raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
 
 
 @contextlib.contextmanager
@@ -75,7 +70,7 @@ def _sim_session(args: argparse.Namespace) -> Iterator[tuple]:
         )
         station.start()
         try:
-            _wait(lambda: link.state.latest is not None, 60, "vehicle state")
+            wait_until(lambda: link.state.latest is not None, 60, "vehicle state", interval=POLL_S)
             yield link, station
         finally:
             station.close()
@@ -89,7 +84,9 @@ def _track(link, station, timeout: float = 30.0) -> None:
     while True:
         station.start_tracking()
         try:
-            _wait(lambda: link.state.latest.mode == Mode.TRACKING, 2.0, "TRACKING")
+            wait_until(
+                lambda: link.state.latest.mode == Mode.TRACKING, 2.0, "TRACKING", interval=POLL_S
+            )
             return
         except TimeoutError:
             if time.monotonic() > deadline:
@@ -116,9 +113,16 @@ def _gizmo_latency(
         before = station.last_gizmo_seq
         sent_ms = send(goal.tolist())
         try:
-            _wait(lambda b=before: station.last_gizmo_seq > b, 5, "the gizmo update")
+            wait_until(
+                lambda b=before: station.last_gizmo_seq > b, 5, "the gizmo update", interval=POLL_S
+            )
             seq = station.last_gizmo_seq
-            _wait(lambda s=seq: link.latency.first_ack_at_or_after(s) is not None, 5, "the ack")
+            wait_until(
+                lambda s=seq: link.latency.first_ack_at_or_after(s) is not None,
+                5,
+                "the ack",
+                interval=POLL_S,
+            )
         except TimeoutError:
             lost += 1  # counted, not hidden: a saturated machine drops or stalls some
             continue
@@ -203,7 +207,12 @@ def _ws_run(args, link, station) -> dict[str, float]:
     camera |= {"look_at": [0.0, 0.0, 1.0], "up_direction": [0.0, 0.0, 1.0]}
     ws.send(msgspec.msgpack.encode({"type": "ViewerCameraMessage", **camera}))
     try:
-        _wait(lambda: set(station.panels) - before, 10, "the websocket client's panel")
+        wait_until(
+            lambda: set(station.panels) - before,
+            10,
+            "the websocket client's panel",
+            interval=POLL_S,
+        )
         (client_id,) = set(station.panels) - before
         station.lease.acquire(client_id, station.lease.token, take_over=True)
         station.gizmo.attach(client_id)

@@ -37,22 +37,13 @@ from flyinghand.shared import messages as msg
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.transport import TransportConfig
+from flyinghand.shared.waiting import wait_until
 
 ONBOARD_OPTS = ("--start", "hover", "--clock", "realtime")
 """The default stack: MPC + L1, both cameras at 30 Hz, the loop under SCHED_FIFO."""
 SCENARIOS = ("slow-subscriber", "flood", "partition", "delay", "loss")
 NETWORK_FAULTS = ("partition", "delay", "loss")
 """Run in network namespaces joined by a faulty wire (``netfaults.py``)."""
-
-
-def wait_until(predicate, timeout: float, what: str) -> None:
-    """Poll ``predicate`` every 20 ms; TimeoutError naming ``what`` after ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
 
 
 def _finite(value: object) -> bool:

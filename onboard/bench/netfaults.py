@@ -34,14 +34,16 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from flyinghand.onboard.bench.link import ONBOARD_OPTS, wait_until
+from flyinghand.onboard.bench.link import ONBOARD_OPTS
 from flyinghand.onboard.bench.netns import ONBOARD_ADDR, ONBOARD_OBSERVED_ADDR, NetnsLink
 from flyinghand.onboard.bench.netpilot import path_at
 from flyinghand.shared import messages as msg
 from flyinghand.shared.benchreport import percentiles
 from flyinghand.shared.keys import Keys
 from flyinghand.shared.messages import Mode
+from flyinghand.shared.rotations import quat_to_matrix, tilt_deg
 from flyinghand.shared.transport import TransportConfig, open_session
+from flyinghand.shared.waiting import wait_until
 
 PORT = 7447
 CUT_S = (3.3, 6.0)
@@ -51,11 +53,6 @@ LONG_CUT_S = 14.0
 DELAYS_MS = (0, 50, 100, 200, 300)
 """Ascending, at most 100 ms apart: a delay raised by d holds the queue d (in order)."""
 LOSS_PCT = (0, 2, 5, 10)
-
-
-def _tilt_deg(quat) -> float:
-    _, x, y, _ = quat  # (w, x, y, z); body z in world has z component 1 - 2 (x² + y²)
-    return float(np.degrees(np.arccos(np.clip(1 - 2 * (x * x + y * y), -1.0, 1.0))))
 
 
 @dataclass(frozen=True)
@@ -97,7 +94,7 @@ class Watch:
                 np.array(s.ee_target_pos),
                 s.target_ack_seq,
                 np.array(s.base_pos),
-                _tilt_deg(s.base_quat),
+                tilt_deg(quat_to_matrix(np.array(s.base_quat))),
             )
         )
 
@@ -124,9 +121,10 @@ class Watch:
             out.append(s)
         return out[::-1]
 
-    def transitions(self, since: float) -> str:
-        """The modes since ``since`` with their times after it: what to print when a wait fails."""
-        out, prev = [], None
+    def transitions(self, last_s: float = 60.0) -> str:
+        """The mode changes of the last ``last_s`` seconds, each with its time from then and the
+        base's position and tilt: what to print when a wait fails."""
+        since, out, prev = time.time() - last_s, [], None
         for s in self.states:
             if s.t >= since and s.mode is not prev:
                 at = ",".join(f"{v:.2f}" for v in s.base)
@@ -255,8 +253,7 @@ def run_partitions(
                 wait_until(lambda: f.tracking_for(2.0), 40, "TRACKING again after the last cut")
             except TimeoutError:
                 not_recovered += 1
-                t_fail = time.time() - 60
-                print(f"partition: not tracking 40 s after a cut: {f.watch.transitions(t_fail)}")
+                print(f"partition: not tracking 40 s after a cut: {f.watch.transitions()}")
                 if not_recovered >= 2:  # stuck: the figures so far, not 40 s per cut left
                     print(f"partition: stopped after {len(done)} of {len(plan)} cuts")
                     break
@@ -272,8 +269,7 @@ def run_partitions(
             wait_until(lambda: f.tracking_for(1.0), 40, "TRACKING after the last cut")
         except TimeoutError:
             not_recovered += 1
-            since = time.time() - 60
-            print(f"partition: not tracking after the last cut: {f.watch.transitions(since)}")
+            print(f"partition: not tracking after the last cut: {f.watch.transitions()}")
         pilot = f.finish()
         alive = f.proc.poll() is None
         watch = f.watch
