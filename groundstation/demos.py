@@ -27,7 +27,6 @@ from flyinghand.groundstation.recorder import FPS, VECTORS, camera_features, fra
 from flyinghand.onboard.controllers import ControllerName
 from flyinghand.onboard.twin.tasks import make_task
 from flyinghand.shared.benchreport import report
-from flyinghand.shared.messages import solve_accepted
 from flyinghand.shared.vehicle import VehicleParams, load_vehicle_params
 
 
@@ -78,7 +77,7 @@ def record_demo(
             cmd,
             state,
             solve_ms=np.nan if out is None else out.lin_ms + out.qp_ms,
-            mpc_ok=out is not None and solve_accepted(out.status),
+            solver_status=None if out is None else out.status,
             l1_wrench=[np.nan] * 6 if out is None else out.l1_wrench,
             latency_ms=0.0,  # in-process: no link
         )

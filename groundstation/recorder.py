@@ -57,11 +57,14 @@ VECTORS = (
     VectorFeature("observation.joints", ("theta1", "theta2", "theta3", "theta4")),
     VectorFeature("mpc.solve_ms", ("solve_ms",)),
     VectorFeature("mpc.ok", ("ok",)),
+    VectorFeature("mpc.status", ("status_index",), categories=msg.SOLVER_STATUSES),
     VectorFeature("l1.wrench", ("fx", "fy", "fz", "tx", "ty", "tz")),
     VectorFeature("link.latency_ms", ("latency_ms",)),
-    VectorFeature("mode", ("mode_index",)),
+    VectorFeature("mode", ("mode_index",), categories=tuple(m.value for m in MODES)),
 )
-"""``mode`` holds the index into ``MODES``; ``link.latency_ms`` is NaN until measured."""
+"""``mpc.ok`` is 1 where the controller flew the tick's solve (``messages.solve_accepted``);
+``mpc.status`` and ``mode`` hold indices into their ``categories`` (in info.json);
+``link.latency_ms`` is NaN until measured."""
 
 
 def camera_features(cameras: dict[str, tuple[int, int]]) -> tuple[VideoFeature, ...]:
@@ -74,18 +77,21 @@ def frame_values(
     state: msg.VehicleState,
     *,
     solve_ms: float,
-    mpc_ok: bool,
+    solver_status: str | None,
     l1_wrench: tuple[float, ...] | list[float],
     latency_ms: float,
 ) -> dict[str, list[float]]:
-    """One row's vector columns (``VECTORS``); NaN for what is not known (yet)."""
+    """One row's vector columns (``VECTORS``); NaN for what is not known (yet).
+    ``solver_status``: the controller's status for the row's tick (None: no controller ran)."""
+    status = solver_status or ""
     return {
         "action": [float(v) for v in cmd.row()],
         "observation.state": [*state.ee_pos, *state.ee_quat, state.gripper],
         "observation.base_pose": [*state.base_pos, *state.base_quat],
         "observation.joints": list(state.theta),
         "mpc.solve_ms": [solve_ms],
-        "mpc.ok": [float(mpc_ok)],
+        "mpc.ok": [float(bool(status) and msg.solve_accepted(status))],
+        "mpc.status": [float(msg.solver_status_code(status))],
         "l1.wrench": list(l1_wrench),
         "link.latency_ms": [latency_ms],
         "mode": [float(MODES.index(state.mode))],
@@ -292,7 +298,7 @@ class EpisodeRecording:
             cmd,
             state,
             solve_ms=tel.solve_ms if tel else np.nan,
-            mpc_ok=tel is not None and msg.solve_accepted(tel.solver_status),
+            solver_status=tel.solver_status if tel else None,
             l1_wrench=tel.l1_wrench if tel else [np.nan] * 6,
             latency_ms=lat[-1] if lat else np.nan,
         )

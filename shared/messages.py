@@ -135,6 +135,24 @@ def solve_accepted(status: str) -> bool:
     return not status.startswith(FALLBACK)
 
 
+SOLVER_OUTCOMES = ("ok", "max_iter", "min_step", "nan", "error")
+"""What a solve can report (HPIPM's statuses; "error" for any other, e.g. ``error_3``)."""
+SOLVER_STATUSES = ("none", *SOLVER_OUTCOMES, *(FALLBACK + o for o in SOLVER_OUTCOMES))
+"""The categories of a dataset's ``mpc.status`` column (it stores the index): "none" when no
+controller ran (disarmed, no telemetry yet), then each outcome as flown, then as refused."""
+
+
+def solver_status_code(status: str) -> int:
+    """``Telemetry.solver_status`` -> its index in ``SOLVER_STATUSES``."""
+    if not status:
+        return 0
+    refused = status.startswith(FALLBACK)
+    outcome = status[len(FALLBACK) :] if refused else status
+    if outcome not in SOLVER_OUTCOMES:
+        outcome = "error"
+    return SOLVER_STATUSES.index(FALLBACK + outcome if refused else outcome)
+
+
 class Telemetry(_Message, frozen=True, kw_only=True):
     controller: str
     mode: Mode

@@ -95,3 +95,46 @@ def test_playback_moves_a_ghost_along_the_recorded_path(demo):
             pb.play(3)
     finally:
         server.stop()
+
+
+def test_recorded_solver_status_matches_the_controllers_own_count(tmp_path, monkeypatch):
+    """Every 7th QP made to fail (HPIPM min_step): the controller flies its previous plan
+    there, and the recorded ``mpc.ok`` / ``mpc.status`` say so row by row."""
+    import dataclasses
+    import itertools
+
+    from flyinghand.onboard.mpc import controller as mpc_controller
+    from flyinghand.onboard.mpc import solver as mpc_solver
+    from flyinghand.shared.messages import SOLVER_STATUSES
+
+    controllers = []
+    init = mpc_controller.MPCController.__init__
+
+    def capture(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        controllers.append(self)
+
+    step, calls = mpc_solver.RTISolver.step, itertools.count(1)
+
+    def failing_every_7th(self, x0):
+        result = step(self, x0)
+        return dataclasses.replace(result, status=2) if next(calls) % 7 == 0 else result
+
+    monkeypatch.setattr(mpc_controller.MPCController, "__init__", capture)
+    monkeypatch.setattr(mpc_solver.RTISolver, "step", failing_every_7th)
+    out = tmp_path / "peg"
+    generate_demos("peg_in_hole", 1, out, seed=1, keep_failures=True, progress=False)
+    (mpc,) = controllers
+    accepted = 1 - mpc.solves_refused / mpc.solves
+    assert mpc.solves_refused > 0.1 * mpc.solves
+
+    table = pq.read_table(data_path(out, 0))
+    ok = np.concatenate(table.column("mpc.ok").to_numpy(zero_copy_only=False))
+    status = np.concatenate(table.column("mpc.status").to_numpy(zero_copy_only=False))
+    names = [SOLVER_STATUSES[int(k)] for k in status]
+    # Rows are every other tick of the controller's: its fraction within two rows' share.
+    assert abs(ok.mean() - accepted) < 2 / len(ok)
+    assert set(names) == {"max_iter", "fallback:min_step"}
+    assert [n == "fallback:min_step" for n in names] == [v == 0 for v in ok]
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["features"]["mpc.status"]["categories"] == list(SOLVER_STATUSES)

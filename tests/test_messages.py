@@ -94,3 +94,16 @@ def test_a_solve_is_accepted_unless_the_controller_fell_back():
         assert solve_accepted(status), status
     assert not solve_accepted(f"{FALLBACK}max_iter")
     assert not solve_accepted(f"{FALLBACK}error_3")
+
+
+def test_solver_status_codes_keep_outcome_and_whether_it_was_flown():
+    from flyinghand.shared.messages import FALLBACK, SOLVER_STATUSES, solver_status_code
+
+    def name(status: str) -> str:
+        return SOLVER_STATUSES[solver_status_code(status)]
+
+    assert name("") == "none"
+    assert name("max_iter") == "max_iter" and name("ok") == "ok"
+    assert name(f"{FALLBACK}nan") == "fallback:nan"
+    assert name("error_7") == "error" and name(f"{FALLBACK}error_7") == "fallback:error"
+    assert len(set(SOLVER_STATUSES)) == len(SOLVER_STATUSES)

@@ -48,6 +48,8 @@ class VectorFeature:
     key: str
     names: tuple[str, ...]
     dtype: str = "float32"
+    categories: tuple[str, ...] = ()
+    """A categorical column stores an index into these (written to info.json beside names)."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +84,8 @@ def features_schema(
     features: dict[str, dict] = {}
     for v in vectors:
         features[v.key] = {"dtype": v.dtype, "shape": [len(v.names)], "names": list(v.names)}
+        if v.categories:
+            features[v.key]["categories"] = list(v.categories)
     for c in videos:
         if image_format == "jpeg":
             features[c.key] = {

@@ -48,6 +48,9 @@ class MPCController(Controller):
         self._failures = 0
         self._initialised = False
         self.last_result = None
+        self.solves = 0
+        self.solves_refused = 0
+        """Solves since start, and those it did not fly (fallback: the previous plan)."""
 
     @staticmethod
     def state_vector(est: StateEstimate) -> np.ndarray:
@@ -113,10 +116,12 @@ class MPCController(Controller):
         x_prev = self.solver.xbar.copy()
         result = self.solver.step(x0)
         self.last_result = result
+        self.solves += 1
         u = self.solver.ubar[0]
         if not result.ok or not np.all(np.isfinite(self.solver.ubar)):
             # Never apply a failed solve: fall back to the previous plan, shifted.
             self._failures += 1
+            self.solves_refused += 1
             self.solver.ubar[:] = u_prev
             self.solver.xbar[:] = x_prev
             u = u_prev[0].copy()
