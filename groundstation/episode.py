@@ -39,9 +39,14 @@ class EpisodeResult:
     end_reason: str
     frames: int
     metrics: dict[str, float] = field(default_factory=dict)
+    """The task's figures (``Task.metrics``) and ``TRACKING_METRIC``."""
     final_ee_pos: tuple[float, ...] = ()
     """Where the EE ended (m, W), as estimated onboard."""
 
+
+TRACKING_METRIC = "tracking_error_final_m"
+"""The EE's distance from onboard's last reference at the end (its tracking error, not the
+task's): ``EpisodeResult.metrics`` beside the task's own figures."""
 
 FrameSink = Callable[[EEPose, TickRecord, msg.VehicleState, dict[str, CameraImage]], None]
 
@@ -141,8 +146,8 @@ def run_episode(
                 break
         final = task.success(plant)
         metrics = {k: float(v) for k, v in task.metrics(plant).items()}
-        if est is not None:
-            metrics["ee_error_m"] = float(np.linalg.norm(est.ee_pos - rec.reference.ee_pos))
+        if est is not None:  # the controller's own error: not how far the task is from done
+            metrics[TRACKING_METRIC] = float(np.linalg.norm(est.ee_pos - rec.reference.ee_pos))
         return EpisodeResult(
             task=task.name,
             seed=seed,

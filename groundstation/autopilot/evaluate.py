@@ -3,7 +3,8 @@
 Each trial is ``episode.run_episode`` — the same onboard service, controller and twin as the
 demonstrations, cameras rendering at 30 Hz of simulated time — with the ACT pilot in the
 loop. Written to ``--out`` (default ``RUN/eval-TASK-sSEED``): ``trials.json`` (per trial:
-seed, success, time to success, duration, end reason, task metrics), ``summary.json``, and an
+seed, success, time to success, duration, end reason, the task's own task-space figures and
+the controller's final tracking error), ``summary.json`` (their medians), and an
 MP4 of the first ``--videos`` trials (both cameras side by side, 50 fps, as the policy saw
 them).
 """
@@ -105,9 +106,9 @@ def summary(results: list[EpisodeResult], wall_s: float) -> dict[str, float | in
         figures["time_to_success_s_median"] = float(
             np.median([r.success_time_s for r in ok if r.success_time_s is not None])
         )
-    errs = [r.metrics["ee_error_m"] for r in results if "ee_error_m" in r.metrics]
-    if errs:
-        figures["final_ee_error_m_median"] = float(np.median(errs))
+    for key in dict.fromkeys(k for r in results for k in r.metrics):  # task's first
+        values = [r.metrics[key] for r in results if key in r.metrics]
+        figures[f"{key}_median"] = float(np.median(values))
     figures["wall_s"] = wall_s
     return figures
 
@@ -132,9 +133,10 @@ def run_eval(args: argparse.Namespace) -> int:
     figures = summary(results, time.perf_counter() - t0)
     (out / "summary.json").write_text(json.dumps(figures, indent=2))
     for r in results:
+        task = ", ".join(f"{k} {v:.3f}" for k, v in r.metrics.items())
         print(
             f"seed {r.seed}: {'success' if r.success else 'failure'} ({r.end_reason}, "
-            f"{r.duration_s:.1f} s)"
+            f"{r.duration_s:.1f} s; {task})"
         )
     report(
         f"{args.task} with {run.name} (seeds {args.seed}..{args.seed + args.trials - 1})",

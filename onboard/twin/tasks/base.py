@@ -73,7 +73,9 @@ class Task(ABC):
         vehicle would need perception for."""
 
     def metrics(self, plant: Plant) -> dict[str, float]:
-        """Task-specific figures for the episode summary."""
+        """Task-space figures for the episode summary: how far the world is from done (the peg
+        tip from the hole's axis, the valve's angle, the object from its spot, the drawer's
+        extension), read from the simulator like ``success``."""
         return {}
 
 

@@ -92,4 +92,8 @@ class PegInHole(Task):
         return bool(tip[0] >= c[0] + INSERTED_DEPTH and np.all(lateral < HOLE_HALF))
 
     def metrics(self, plant: Plant) -> dict[str, float]:
-        return {"peg_tip_depth_m": float(self.peg_tip(plant)[0] - self.hole_centre[0])}
+        tip, c = self.peg_tip(plant), self.hole_centre
+        return {
+            "peg_tip_to_axis_m": float(np.hypot(*(tip[1:] - c[1:]))),
+            "peg_tip_depth_m": float(tip[0] - c[0]),
+        }
