@@ -176,8 +176,15 @@ def test_train_command_resumes_and_refuses_to_overwrite(demo_dataset, tmp_path, 
     assert main([*args, "--steps", "15", "--resume"]) == 0
     out = capsys.readouterr().out
     assert "trained 15 steps" in out
+    # Peg-in-hole demos hold the peg (gripper 1) at one orientation: said, not hidden in a mean.
+    assert "training L1 per action group (normalised, last 50 steps): position " in out
+    assert "gripper constant in this dataset: not learned" in out
+    assert "rotation constant in this dataset: not learned" in out
     history = json.loads((run / "history.json").read_text())
     assert history["step"] == list(range(1, 16))  # continued, not restarted
+    assert all(len(history[f"train_{g}"]) == 15 for g in ("position", "rotation", "gripper"))
+    stored = json.loads((run / "train.json").read_text())
+    assert "gripper" in stored["constant_action_columns"]
     assert (
         main(
             [
@@ -222,3 +229,28 @@ def test_bench_policy_prints_a_table_and_writes_json(tmp_path, capsys):
     figures = json.loads(path.read_text())
     assert 0 < figures["tiny_inference_ms_p50"] <= figures["tiny_inference_ms_p99"]
     assert figures["tiny_train_steps_per_s"] > 0
+
+
+def test_loss_is_reported_per_action_group():
+    from flyinghand.groundstation.autopilot.model import l1_by_group
+    from flyinghand.groundstation.autopilot.train import constant_columns, constant_summary
+
+    target = torch.zeros(2, 4, 10)
+    pred = target.clone()
+    pred[..., 0] = 0.6  # only x is off
+    is_pad = torch.zeros(2, 4, dtype=torch.bool)
+    is_pad[1] = True  # a padded sample counts for nothing
+    pred[1] = 9.0
+    l1, groups = l1_by_group(pred, target, is_pad)
+    assert float(l1) == pytest.approx(0.06)  # the ten-column mean: looks 3.3x smaller
+    assert groups == pytest.approx({"position": 0.2, "rotation": 0.0, "gripper": 0.0})
+
+    actions = np.random.default_rng(0).normal(size=(30, 10))
+    actions[:, 3:9] = [1, 0, 0, 0, 1, 0]
+    actions[:, 1] = 0.5
+    assert constant_columns(actions) == ["y", "r11", "r21", "r31", "r12", "r22", "r32"]
+    assert constant_summary(constant_columns(actions)) == [
+        "position: y constant in this dataset: not learned",
+        "rotation constant in this dataset: not learned",
+    ]
+

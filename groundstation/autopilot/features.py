@@ -15,6 +15,10 @@ import numpy as np
 from flyinghand.shared.rotations import matrix_to_quat, quat_to_matrix
 
 POSE_DIM = 10
+ACTION_GROUPS = {"position": slice(0, 3), "rotation": slice(3, 9), "gripper": slice(9, 10)}
+"""The policy vector's parts, for losses reported per part (their scales differ: a mean over
+all ten columns hides the position error behind the often constant rotation and gripper)."""
+COLUMNS = ("x", "y", "z", "r11", "r21", "r31", "r12", "r22", "r32", "gripper")
 CAMERA_HW = (480, 640)
 _REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4}
 _REDUCED[8] = cv2.IMREAD_REDUCED_COLOR_8

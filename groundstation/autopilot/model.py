@@ -16,7 +16,7 @@ import math
 import torch
 from flyinghand.groundstation.autopilot.backbone import make_backbone
 from flyinghand.groundstation.autopilot.config import ACTConfig
-from flyinghand.groundstation.autopilot.features import POSE_DIM
+from flyinghand.groundstation.autopilot.features import ACTION_GROUPS, POSE_DIM
 from torch import nn
 
 
@@ -135,9 +135,25 @@ def act_loss(
     logvar: torch.Tensor,
     kl_weight: float,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """L1 over the real (unpadded) steps of the chunk + kl_weight x KL(q(z|s,a) || N(0, I))."""
-    valid = (~is_pad).unsqueeze(-1).to(pred.dtype)
-    l1 = (torch.abs(pred - target) * valid).sum() / (valid.sum() * pred.shape[-1]).clamp(min=1)
+    """L1 over the real (unpadded) steps of the chunk + kl_weight x KL(q(z|s,a) || N(0, I)).
+    The parts also hold the L1 of each ``ACTION_GROUPS`` part (normalised units)."""
+    l1, groups = l1_by_group(pred, target, is_pad)
     kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(-1).mean()
     loss = l1 + kl_weight * kl
-    return loss, {"loss": loss.item(), "l1": l1.item(), "kl": kl.item()}
+    return loss, {"loss": loss.item(), "l1": l1.item(), "kl": kl.item(), **groups}
+
+
+def l1_by_group(
+    pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Mean L1 over the unpadded steps: over all columns (a tensor, to train on) and per
+    action group."""
+    valid = (~is_pad).unsqueeze(-1).to(pred.dtype)
+    err = torch.abs(pred - target) * valid
+    steps = valid.sum().clamp(min=1)
+    l1 = err.sum() / (steps * pred.shape[-1])
+    groups = {
+        name: float(err[..., cols].sum() / (steps * (cols.stop - cols.start)))
+        for name, cols in ACTION_GROUPS.items()
+    }
+    return l1, groups

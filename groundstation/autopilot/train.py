@@ -20,7 +20,8 @@ import numpy as np
 import torch
 from flyinghand.groundstation.autopilot.config import ACTConfig, named_config
 from flyinghand.groundstation.autopilot.data import ChunkDataset, load_episodes, split_episodes
-from flyinghand.groundstation.autopilot.model import ACT, act_loss
+from flyinghand.groundstation.autopilot.features import ACTION_GROUPS, COLUMNS
+from flyinghand.groundstation.autopilot.model import ACT, act_loss, l1_by_group
 from flyinghand.groundstation.autopilot.normalize import Normalizer, normalize_images
 from flyinghand.groundstation.autopilot.policy import BEST, LAST, ACTPolicy, PolicyError
 from flyinghand.groundstation.autopilot.threads import use_threads
@@ -28,6 +29,30 @@ from flyinghand.groundstation.dataset.layout import DatasetError
 
 VAL_SAMPLES = 256
 """Validation rows (fixed, evenly spread over the validation episodes)."""
+GROUPS = tuple(ACTION_GROUPS)
+CONSTANT_PTP = 1e-6
+"""An action column that varies less than this over the training episodes is constant there:
+the policy outputs its one value and learns nothing about it."""
+
+
+def constant_columns(actions: np.ndarray) -> list[str]:
+    """The policy-vector columns (``COLUMNS``) that never change in ``actions`` (N, 10)."""
+    return [
+        c for c, ptp in zip(COLUMNS, np.ptp(actions, axis=0), strict=True) if ptp < CONSTANT_PTP
+    ]
+
+
+def constant_summary(columns: list[str]) -> list[str]:
+    """One line per action group with constant columns: whole groups by name."""
+    lines = []
+    for group, cols in ACTION_GROUPS.items():
+        names = COLUMNS[cols]
+        same = [c for c in names if c in columns]
+        if len(same) == len(names):
+            lines.append(f"{group} constant in this dataset: not learned")
+        elif same:
+            lines.append(f"{group}: {', '.join(same)} constant in this dataset: not learned")
+    return lines
 
 
 @dataclass
@@ -39,6 +64,10 @@ class TrainResult:
     final_train_loss: float
     steps_per_s: float
     history: dict = field(default_factory=dict)
+    constant: list[str] = field(default_factory=list)
+    """Action columns constant over the training episodes (``constant_columns``)."""
+    group_l1: dict[str, float] = field(default_factory=dict)
+    """Training L1 per action group over the last 50 steps (normalised units)."""
 
 
 def random_shift(images: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
@@ -107,6 +136,8 @@ class Trainer:
         self.rng = np.random.default_rng(seed)
         self.step = 0
         self.history: dict[str, list] = {"step": [], "train": [], "val_step": [], "val": []}
+        for g in GROUPS:  # L1 per action group (normalised units), training and validation
+            self.history[f"train_{g}"], self.history[f"val_{g}"] = [], []
 
     def _prepare(self, b: dict[str, torch.Tensor], augment: bool) -> tuple:
         images = b["images"]
@@ -138,25 +169,31 @@ class Trainer:
         self.step += 1
         self.history["step"].append(self.step)
         self.history["train"].append(parts["loss"])
+        for g in GROUPS:
+            self.history[f"train_{g}"].append(parts[g])
         return parts
 
     @torch.no_grad()
-    def validate(self) -> float:
-        """Mean L1 over the validation rows, predicted as in flight (z = 0)."""
+    def validate(self) -> dict[str, float]:
+        """Mean L1 over the validation rows, predicted as in flight (z = 0): ``l1`` over all
+        columns and one per action group (weighted by each batch's unpadded steps)."""
         assert self.val_ds is not None
         self.model.eval()
         n = len(self.val_ds)
         rows = np.unique(np.linspace(0, n - 1, min(VAL_SAMPLES, n)).astype(int))
-        total = count = 0.0
+        sums = dict.fromkeys(("l1", *GROUPS), 0.0)
+        weight = 0.0
         for start in range(0, len(rows), 32):
             images, state, actions, is_pad = self._prepare(
                 _batch(self.val_ds, rows[start : start + 32], self.device), False
             )
             pred, _, _ = self.model(images, state)
-            valid = (~is_pad).unsqueeze(-1).float()
-            total += float((torch.abs(pred - actions) * valid).sum())
-            count += float(valid.sum()) * pred.shape[-1]
-        return total / max(count, 1.0)
+            l1, groups = l1_by_group(pred, actions, is_pad)
+            steps = float((~is_pad).sum())
+            for k, v in {"l1": float(l1), **groups}.items():
+                sums[k] += v * steps
+            weight += steps
+        return {k: v / max(weight, 1.0) for k, v in sums.items()}
 
     def policy(self, meta: dict) -> ACTPolicy:
         return ACTPolicy(self.model, self.train_ds_cameras, self.state_norm, self.action_norm, meta)
@@ -181,7 +218,7 @@ class Trainer:
     def restore(self, ck: dict) -> None:
         self.model.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["optimizer"])
-        self.step, self.history = int(ck["step"]), ck["history"]
+        self.step, self.history = int(ck["step"]), self.history | ck["history"]
         self.rng.bit_generator.state = ck["rng"]
         self.gen.set_state(ck["gen"])
 
@@ -192,18 +229,36 @@ def plot_losses(history: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    fig, (ax, by_group) = plt.subplots(1, 2, figsize=(12, 4), dpi=100)
     train = np.asarray(history["train"], float)
+    w = max(1, len(train) // 50)
+
+    def smooth(values: list) -> np.ndarray:
+        return np.convolve(np.asarray(values, float), np.ones(w) / w, mode="valid")
+
     if len(train):
-        w = max(1, len(train) // 50)
-        smooth = np.convolve(train, np.ones(w) / w, mode="valid")
-        ax.plot(history["step"][w - 1 :], smooth, label=f"train loss (L1 + KL, mean of {w})")
+        ax.plot(history["step"][w - 1 :], smooth(train), label=f"train loss (L1 + KL, mean of {w})")
     if history["val"]:
         ax.plot(history["val_step"], history["val"], "o-", label="validation L1 (z = 0)")
-    ax.set_xlabel("step")
-    ax.set_yscale("log")
-    ax.grid(alpha=0.3)
-    ax.legend()
+    for i, g in enumerate(GROUPS):
+        colour = f"C{i}"
+        if len(history.get(f"train_{g}", [])) >= w:
+            by_group.plot(
+                history["step"][w - 1 :],
+                smooth(history[f"train_{g}"]),
+                colour,
+                label=f"train L1 {g}",
+            )
+        if history.get(f"val_{g}"):
+            by_group.plot(
+                history["val_step"], history[f"val_{g}"], f"{colour}o--", label=f"validation L1 {g}"
+            )
+    by_group.set_title("L1 per action group (normalised)")
+    for a in (ax, by_group):
+        a.set_xlabel("step")
+        a.set_yscale("log")
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -246,6 +301,8 @@ def train(
     train_eps = [by_index[i] for i in train_idx]
     state_norm = Normalizer.fit(np.concatenate([e.state for e in train_eps]), cfg.std_floor)
     action_norm = Normalizer.fit(np.concatenate([e.action for e in train_eps]), cfg.std_floor)
+    constant = constant_columns(np.concatenate([e.action for e in train_eps]))
+    constant_groups = {g for g, c in ACTION_GROUPS.items() if set(COLUMNS[c]) <= set(constant)}
     train_ds = ChunkDataset(train_eps, cfg.chunk, cfg.image_hw)
     val_ds = (
         ChunkDataset([by_index[i] for i in val_idx], cfg.chunk, cfg.image_hw) if val_idx else None
@@ -256,6 +313,7 @@ def train(
         "train_episodes": train_idx,
         "val_episodes": val_idx,
         "seed": seed,
+        "constant_action_columns": constant,
     }
     best_loss, best_step = math.inf, 0
     if resume and last.exists():
@@ -290,18 +348,28 @@ def train(
         desc=f"train {cfg.name}",
     )
     t0, s0 = time.perf_counter(), trainer.step
-    recent: list[float] = []
+    recent: list[dict[str, float]] = []
     try:
         while trainer.step < steps:
             parts = trainer.train_step()
-            recent = [*recent, parts["loss"]][-50:]
+            recent = [*recent, parts][-50:]
             bar.update(1)
-            bar.set_postfix(loss=f"{np.mean(recent):.4f}", best=f"{best_loss:.4f}")
+            mean = {k: float(np.mean([p[k] for p in recent])) for k in ("loss", *GROUPS)}
+            bar.set_postfix(
+                loss=f"{mean['loss']:.4f}",
+                **{g[:3]: f"{mean[g]:.4f}" for g in GROUPS if g not in constant_groups},
+                best=f"{best_loss:.4f}",
+            )
             if trainer.step % eval_every == 0 or trainer.step == steps:
-                score = trainer.validate() if val_ds is not None else float(np.mean(recent))
                 if val_ds is not None:
+                    val = trainer.validate()
+                    score = val["l1"]
                     trainer.history["val_step"].append(trainer.step)
                     trainer.history["val"].append(score)
+                    for g in GROUPS:
+                        trainer.history[f"val_{g}"].append(val[g])
+                else:
+                    score = mean["loss"]
                 if score < best_loss:
                     best_loss, best_step = score, trainer.step
                     pol = trainer.policy(meta | {"step": trainer.step, "score": score})
@@ -316,9 +384,11 @@ def train(
         trainer.step,
         best_step,
         best_loss,
-        float(np.mean(recent)) if recent else math.nan,
+        float(np.mean([p["loss"] for p in recent])) if recent else math.nan,
         rate,
         trainer.history,
+        constant,
+        {g: float(np.mean([p[g] for p in recent])) for g in GROUPS} if recent else {},
     )
 
 
@@ -344,5 +414,10 @@ def run_train(args: argparse.Namespace) -> int:
         f"{res.best_loss:.4f} at step {res.best_step}; final training loss "
         f"{res.final_train_loss:.4f}"
     )
+    if res.group_l1:
+        groups = ", ".join(f"{g} {v:.4f}" for g, v in res.group_l1.items())
+        print(f"training L1 per action group (normalised, last 50 steps): {groups}")
+    for line in constant_summary(res.constant):
+        print(line)
     print(f"policy: {Path(args.out) / BEST}   curves: {Path(args.out) / 'loss.png'}")
     return 0
