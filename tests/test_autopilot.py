@@ -253,4 +253,3 @@ def test_loss_is_reported_per_action_group():
         "position: y constant in this dataset: not learned",
         "rotation constant in this dataset: not learned",
     ]
-
