@@ -304,6 +304,17 @@ def _parser() -> argparse.ArgumentParser:
     )
     dem.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     dem.add_argument("--episodes", type=int, default=3, help="episodes per task")
+    seek = bench_sub.add_parser(
+        "seek",
+        help="a video dataset sample's random-access read time at several keyframe intervals",
+        description="One peg-in-hole demo (both cameras) encoded at each keyframe interval; "
+        "random rows read as a loader does (seek + decode): time per sample, packets decoded, "
+        "MB per minute, encode cost, and the JPEG dataset's read time beside them.",
+    )
+    seek.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    seek.add_argument("--intervals", default="2,5,10,25,250", help="keyframe intervals (frames)")
+    seek.add_argument("--samples", type=int, default=200, help="random rows read per interval")
+    seek.add_argument("--seed", type=int, default=0, help="the demo's seed and the rows' draw")
     pil = bench_sub.add_parser(
         "pilots",
         help="success rate of each task's scripted pilot over seeds (closed loop, lockstep)",
@@ -432,6 +443,7 @@ COMMANDS: dict[str, tuple[str, str | None]] = {
     "bench demos": ("flyinghand.groundstation.demos:run_bench_demos", None),
     "bench twin": ("flyinghand.onboard.bench.twin:run_bench_twin", None),
     "bench tracking": ("flyinghand.onboard.bench.tracking:run_bench_tracking", "bench"),
+    "bench seek": ("flyinghand.groundstation.dataset.seekbench:run_bench_seek", None),
     "bench recording": ("flyinghand.groundstation.dataset.bench:run_bench_recording", None),
     "bench link": ("flyinghand.onboard.bench.link:run_bench_link", None),
     "bench stream": ("flyinghand.webui.streambench:run_bench_stream", "bench"),

@@ -19,7 +19,12 @@ from flyinghand.groundstation.dataset.layout import (
     video_path,
 )
 from flyinghand.groundstation.dataset.stats import merge_stats, vector_stats
-from flyinghand.groundstation.dataset.video import read_frames
+from flyinghand.groundstation.dataset.video import (
+    KEYFRAME_INTERVAL,
+    keyframe_count,
+    read_frame,
+    read_frames,
+)
 from flyinghand.groundstation.dataset.writer import DatasetWriter
 
 VECS = (
@@ -222,3 +227,18 @@ def test_check_catches_a_truncated_jpeg(tmp_path):
     (problem,) = check_dataset(tmp_path)
     assert "observation.images.ee row 4 is not a whole JPEG (1 such rows)" in problem
     assert camera_frames(tmp_path) == {CAMS[0].key: (10, 10), CAMS[1].key: (10, 9)}
+
+
+def test_a_random_frame_decodes_from_its_keyframe_not_the_episode_start(tmp_path):
+    _, index = record(tmp_path, 3, 95)
+    path = video_path(tmp_path, CAMS[0].key, index)
+    assert keyframe_count(path) >= -(-95 // KEYFRAME_INTERVAL)
+    every = read_frames(path)
+    for i in (0, 9, 10, 47, 63, 94):
+        frame, packets = read_frame(path, i)
+        assert packets <= KEYFRAME_INTERVAL, (i, packets)
+        assert np.array_equal(frame, every[i])
+    assert read_frame(path, 94)[1] == 94 % KEYFRAME_INTERVAL + 1
+    with pytest.raises(ValueError, match="has no frame 95"):
+        read_frame(path, 95)
+

@@ -28,18 +28,30 @@ ENCODERS = {
 """info.json codec name -> (FFmpeg encoder, options). h264 by default: the only one that keeps
 up on two cores beside the onboard loop (one thread per camera, no lookahead); LeRobot reads
 both."""
+KEYFRAME_INTERVAL = 10
+"""Frames from one keyframe to the next (FFmpeg's gop_size; the encoder may add more at scene
+cuts). A random frame decodes from the keyframe before it: at most this many packets. Chosen
+from ``flyinghand bench seek`` (README "Recorded data"): FFmpeg's default (250) made one
+random frame cost ~125 decodes; 10 brings it near a JPEG's cost for a modest size increase."""
 ENCODER_NICE = 10
 """Encoder threads run at this niceness (Linux: per thread): a lagging encoder only makes the
 recorder wait, a starved control loop would fly worse."""
 
 
-class VideoError(RuntimeError):
+class VideoError(ValueError):
     pass
 
 
 class VideoEncoder:
     def __init__(
-        self, path: Path, width: int, height: int, fps: int, codec: str = "h264", depth: int = 256
+        self,
+        path: Path,
+        width: int,
+        height: int,
+        fps: int,
+        codec: str = "h264",
+        depth: int = 256,
+        keyframe_interval: int = KEYFRAME_INTERVAL,
     ) -> None:
         if codec not in ENCODERS:
             raise VideoError(f"unknown codec {codec!r} (have: {', '.join(ENCODERS)})")
@@ -50,6 +62,7 @@ class VideoEncoder:
         self._stream = self._container.add_stream(name, rate=fps, options=dict(options))
         self._stream.width, self._stream.height = width, height
         self._stream.pix_fmt = "yuv420p"
+        self._stream.codec_context.gop_size = keyframe_interval
         self._queue: queue.Queue[bytes | np.ndarray | None] = queue.Queue(maxsize=depth)
         self.frames = 0
         self.dropped = 0
@@ -126,6 +139,26 @@ def read_frames(path: Path) -> list[np.ndarray]:
     """Every frame of a video as RGB arrays (for checks and tests)."""
     with av.open(str(path)) as c:
         return [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+
+
+def read_frame(path: Path, index: int) -> tuple[np.ndarray, int]:
+    """Frame ``index`` as RGB, the way a dataset loader reads one sample: open, seek to the
+    keyframe at or before it, decode forward. Returns the frame and the packets decoded."""
+    with av.open(str(path)) as c:
+        stream = c.streams.video[0]
+        step = 1 / (float(stream.average_rate) * float(stream.time_base))  # pts per frame
+        pts = round(index * step)
+        c.seek(pts, stream=stream, backward=True, any_frame=False)
+        for packets, packet in enumerate(c.demux(stream), start=1):
+            for frame in packet.decode():
+                if frame.pts is not None and frame.pts >= pts - step / 2:
+                    return frame.to_ndarray(format="rgb24"), packets
+    raise VideoError(f"{path} has no frame {index}")
+
+
+def keyframe_count(path: Path) -> int:
+    with av.open(str(path)) as c:
+        return sum(p.is_keyframe for p in c.demux(video=0) if p.size)
 
 
 def count_frames(path: Path) -> tuple[int, list[float]]:
