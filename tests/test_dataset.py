@@ -241,4 +241,3 @@ def test_a_random_frame_decodes_from_its_keyframe_not_the_episode_start(tmp_path
     assert read_frame(path, 94)[1] == 94 % KEYFRAME_INTERVAL + 1
     with pytest.raises(ValueError, match="has no frame 95"):
         read_frame(path, 95)
-
