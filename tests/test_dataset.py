@@ -241,3 +241,18 @@ def test_a_random_frame_decodes_from_its_keyframe_not_the_episode_start(tmp_path
     assert read_frame(path, 94)[1] == 94 % KEYFRAME_INTERVAL + 1
     with pytest.raises(ValueError, match="has no frame 95"):
         read_frame(path, 95)
+
+
+def test_bench_seek_measures_each_interval_and_names_a_bad_flag(tmp_path, capsys):
+    import cv2
+    from flyinghand.groundstation.cli import main
+    from flyinghand.groundstation.dataset.seekbench import measure
+
+    jpegs = [cv2.imencode(".jpg", image(0, i))[1].tobytes() for i in range(60)]
+    figures = measure({"base": jpegs, "ee": jpegs}, 50.0, (2, 25), 20, 0, tmp_path)
+    assert figures["g2_packets_per_frame_max"] <= 2 < figures["g25_packets_per_frame_max"] <= 25
+    assert figures["g2_keyframes"] == 2 * 30 and figures["g25_keyframes"] >= 2 * 3
+    assert figures["g2_MB_per_min"] > 0 and figures["g25_MB_per_min"] > 0
+    assert figures["g2_sample_ms_p50"] > 0 and figures["jpeg_sample_ms_p50"] > 0
+    assert main(["bench", "seek", "--intervals", "10,x"]) == 2
+    assert "--intervals: comma-separated integers, got '10,x'" in capsys.readouterr().err
