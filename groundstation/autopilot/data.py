@@ -1,10 +1,12 @@
 """Training samples from a LeRobotDataset: (both images, measured EE pose) -> the next K
 commanded EE targets.
 
-Every kept episode is loaded into memory once, its camera frames as JPEG at the model's
-resolution (the recorder's own JPEGs when the dataset stores images; decoded from the MP4s and
-re-encoded otherwise), so a 50-episode dataset fits in a few GB and each sample decodes only
-its two frames. Sample t of an episode: images and state at row t; the action chunk is rows
+Every kept episode is loaded into memory once. Camera frames go through the very function
+flight uses (``features.decode_camera`` on the recorder's own JPEGs; ``camera_input`` on frames
+decoded from the MP4s), so a training sample's tensors equal flight's for the same frame. At a
+small model resolution they are kept decoded (60x80: 14 kB a frame); at a large one the
+camera's own JPEGs are kept (a video dataset's frames re-encoded once, quality 95) and decoded
+per sample. Sample t of an episode: images and state at row t; the action chunk is rows
 t .. t+K-1, padded with the last row and masked (``is_pad``) past the episode's end.
 """
 
@@ -16,7 +18,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import torch
-from flyinghand.groundstation.autopilot.features import decode_camera, encode_camera, to_policy
+from flyinghand.groundstation.autopilot.features import (
+    camera_input,
+    decode_camera,
+    encode_camera,
+    to_policy,
+)
 from flyinghand.groundstation.dataset.layout import (
     EPISODES_PATH,
     DatasetError,
@@ -37,8 +44,17 @@ class Episode:
     """(N, 10) measured EE pose (policy representation)."""
     action: np.ndarray
     """(N, 10) commanded EE target."""
-    images: dict[str, list[bytes]]
-    """camera key -> N JPEGs at the model's resolution."""
+    images: dict[str, np.ndarray | list[bytes]]
+    """camera key -> (N, H, W, 3) uint8 frames at the model's resolution, or N JPEGs (any
+    size) decoded per sample (``image``)."""
+
+    def image(self, key: str, t: int, hw: tuple[int, int]) -> np.ndarray:
+        frames = self.images[key]
+        return decode_camera(frames[t], hw) if isinstance(frames, list) else frames[t]
+
+
+KEEP_DECODED_BYTES = 120 * 160 * 3
+"""Frames up to this size are kept decoded in memory; larger ones as JPEG."""
 
 
 def camera_keys(root: Path) -> list[str]:
@@ -74,32 +90,24 @@ def load_episodes(
         state = np.array(table.column(STATE_KEY).to_pylist(), float)
         if not (np.all(np.isfinite(action)) and np.all(np.isfinite(state))):
             raise DatasetError(f"episode {idx}: non-finite action or state values")
-        images = {}
+        decoded = hw[0] * hw[1] * 3 <= KEEP_DECODED_BYTES
+        images: dict[str, np.ndarray | list[bytes]] = {}
         for key in cams:
             if info["features"][key]["dtype"] == "image":
                 blobs = [v["bytes"] for v in table.column(key).to_pylist()]
-                images[key] = (
-                    [encode_camera(decode_camera(b, hw)) for b in blobs]
-                    if hw != (480, 640)
-                    else blobs
-                )
+                images[key] = np.stack([decode_camera(b, hw) for b in blobs]) if decoded else blobs
             else:
                 frames = read_frames(video_path(root, key, idx))
                 if len(frames) != len(action):
                     raise DatasetError(
                         f"episode {idx}: {key} has {len(frames)} frames for {len(action)} rows"
                     )
-                images[key] = [encode_camera(_resize(f, hw)) for f in frames]
+                small = [camera_input(f, hw) for f in frames]
+                images[key] = (
+                    np.stack(small) if decoded else [encode_camera(f, quality=95) for f in small]
+                )
         out.append(Episode(idx, to_policy(state), to_policy(action), images))
     return out
-
-
-def _resize(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    import cv2
-
-    if rgb.shape[:2] == tuple(hw):
-        return rgb
-    return cv2.resize(rgb, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
 
 def split_episodes(indices: list[int], val_fraction: float, seed: int) -> tuple[list, list]:
@@ -108,7 +116,7 @@ def split_episodes(indices: list[int], val_fraction: float, seed: int) -> tuple[
     if len(indices) < 5 or val_fraction <= 0:
         return list(indices), []
     rng = np.random.default_rng(seed)
-    order = list(rng.permutation(indices))
+    order = [int(i) for i in rng.permutation(indices)]  # Python ints: they go into train.json
     n_val = max(1, round(val_fraction * len(indices)))
     return sorted(order[n_val:]), sorted(order[:n_val])
 
@@ -131,7 +139,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         ep = self.episodes[e]
         n = len(ep.action)
         rows = np.minimum(np.arange(t, t + self.chunk), n - 1)
-        images = np.stack([decode_camera(ep.images[c][t], self.hw) for c in self.cams])
+        images = np.stack([ep.image(c, t, self.hw) for c in self.cams])
         return {
             "images": torch.from_numpy(images).permute(0, 3, 1, 2),  # (C, 3, H, W) uint8
             "state": torch.as_tensor(ep.state[t], dtype=torch.float32),

@@ -19,9 +19,6 @@ ACTION_GROUPS = {"position": slice(0, 3), "rotation": slice(3, 9), "gripper": sl
 """The policy vector's parts, for losses reported per part (their scales differ: a mean over
 all ten columns hides the position error behind the often constant rotation and gripper)."""
 COLUMNS = ("x", "y", "z", "r11", "r21", "r31", "r12", "r22", "r32", "gripper")
-CAMERA_HW = (480, 640)
-_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4}
-_REDUCED[8] = cv2.IMREAD_REDUCED_COLOR_8
 
 
 def quat_to_6d(q: np.ndarray) -> np.ndarray:
@@ -62,19 +59,23 @@ def from_policy(v: np.ndarray) -> np.ndarray:
     return out.reshape(*v.shape[:-1], 8)
 
 
+def camera_input(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """A decoded camera frame (H, W, 3) uint8 RGB -> the policy's input size ``hw`` (area
+    averaging). The one resize both training and flight use, whatever stored the frame."""
+    if rgb.shape[:2] == tuple(hw):
+        return np.ascontiguousarray(rgb)
+    return cv2.resize(rgb, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+
+
 def decode_camera(jpeg: bytes, hw: tuple[int, int]) -> np.ndarray:
-    """A camera's JPEG -> (H, W, 3) uint8 RGB at ``hw``: decoded at reduced scale by the JPEG
-    decoder itself when ``hw`` divides the frame by 1, 2, 4 or 8 (the cheapest resize there is,
-    and the one training and flight both use), else decoded and area-resized."""
-    buf = np.frombuffer(jpeg, np.uint8)
-    factor = CAMERA_HW[0] // hw[0]
-    exact = CAMERA_HW[0] % hw[0] == 0 and CAMERA_HW[1] == hw[1] * factor and factor in _REDUCED
-    bgr = cv2.imdecode(buf, _REDUCED[factor] if exact else cv2.IMREAD_COLOR)
+    """A camera's JPEG -> (H, W, 3) uint8 RGB at ``hw``: decoded at full size, then
+    ``camera_input``. (A reduced-scale JPEG decode is cheaper, but its factor must come from
+    the JPEG's own size: guessed from the camera's, it decoded a 60x80 training JPEG at 8x10
+    and upsampled it while flight saw real 60x80 images.)"""
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError("a camera frame is not a decodable JPEG")
-    if bgr.shape[:2] != tuple(hw):
-        bgr = cv2.resize(bgr, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+    return camera_input(np.ascontiguousarray(bgr[:, :, ::-1]), hw)
 
 
 def encode_camera(rgb: np.ndarray, quality: int = 90) -> bytes:

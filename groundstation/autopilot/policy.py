@@ -95,9 +95,15 @@ class ACTPolicy:
         state8 = np.asarray(state8, float)
         if state8.shape != (8,) or not np.all(np.isfinite(state8)):
             raise PolicyError(f"the EE state must be 8 finite numbers, got {state8!r}")
+        img, st = self.inputs(jpegs, state8)
+        out, _, _ = self.model(img, st)
+        return self.action_norm.unnormalize(out[0].double().cpu().numpy())
+
+    def inputs(self, jpegs: dict[str, bytes], state8: np.ndarray) -> tuple[torch.Tensor, ...]:
+        """What the network sees in flight: (1, C, 3, H, W) normalised images and (1, 10)
+        normalised state, on the model's device (training builds the same: tested)."""
         images = np.stack([decode_camera(jpegs[n], self.cfg.image_hw) for n in self.camera_names])
         device = next(self.model.parameters()).device
         img = normalize_images(torch.from_numpy(images).permute(0, 3, 1, 2)[None].to(device))
         st = torch.as_tensor(self.state_norm.normalize(to_policy(state8)), dtype=torch.float32)
-        out, _, _ = self.model(img, st[None].to(device))
-        return self.action_norm.unnormalize(out[0].double().cpu().numpy())
+        return img, st[None].to(device)
