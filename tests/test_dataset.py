@@ -30,6 +30,7 @@ from flyinghand.groundstation.dataset.writer import DatasetWriter
 VECS = (
     VectorFeature("action", ("x", "y", "z", "qw", "qx", "qy", "qz", "gripper")),
     VectorFeature("observation.state", ("x", "y", "z", "qw", "qx", "qy", "qz")),
+    VectorFeature("mpc.ok", ("ok",)),
 )
 CAMS = (
     VideoFeature("observation.images.base", 48, 64),
@@ -41,6 +42,7 @@ def frame_values(ep: int, i: int) -> dict[str, np.ndarray]:
     return {
         "action": np.arange(8, dtype=np.float32) + 100 * ep + 0.01 * i,
         "observation.state": np.full(7, ep - 0.5 * i, np.float32),
+        "mpc.ok": [float(i % 3 != 0)],
     }
 
 
@@ -256,3 +258,46 @@ def test_bench_seek_measures_each_interval_and_names_a_bad_flag(tmp_path, capsys
     assert figures["g2_sample_ms_p50"] > 0 and figures["jpeg_sample_ms_p50"] > 0
     assert main(["bench", "seek", "--intervals", "10,x"]) == 2
     assert "--intervals: comma-separated integers, got '10,x'" in capsys.readouterr().err
+
+
+def test_check_names_what_lerobot_would_read_otherwise(tmp_path):
+    """Each point of the LeRobot format the loader depends on, broken one by one in a good
+    dataset (the layout of datasets written before they were fixed)."""
+    import json
+
+    import pyarrow as pa
+    from flyinghand.groundstation.dataset.layout import STATS_PATH, TASKS_PATH
+    from flyinghand.groundstation.dataset.stats import STAT_NAMES
+
+    record(tmp_path, 0, 30)
+    assert check_dataset(tmp_path) == []
+    stats = json.loads((tmp_path / STATS_PATH).read_text())
+    assert set(stats) == {v.key for v in VECS} | {c.key for c in CAMS} | {
+        "timestamp",
+        "frame_index",
+        "episode_index",
+        "index",
+        "task_index",
+    }
+    assert all(set(entry) == set(STAT_NAMES) for entry in stats.values())
+    assert np.shape(stats[CAMS[0].key]["mean"]) == (3, 1, 1)
+    assert pq.read_table(data_path(tmp_path, 0)).schema.field("mpc.ok").type == pa.float32()
+
+    pq.write_table(pa.table({"task": ["peg_in_hole"], "task_index": [0]}), tmp_path / TASKS_PATH)
+    t = pq.read_table(data_path(tmp_path, 0))
+    ok = t.column("mpc.ok").combine_chunks()
+    listed = pa.FixedSizeListArray.from_arrays(ok, 1)
+    pq.write_table(
+        t.set_column(t.schema.get_field_index("mpc.ok"), "mpc.ok", listed), data_path(tmp_path, 0)
+    )
+    del stats[CAMS[0].key], stats["timestamp"], stats["action"]["q01"]
+    (tmp_path / STATS_PATH).write_text(json.dumps(stats))
+    problems = check_dataset(tmp_path)
+    assert problems == [
+        "data/chunk-000/file-000.parquet: mpc.ok is stored as fixed_size_list<element: float>[1] "
+        "for shape [1]; LeRobot's features give a plain scalar",
+        f"{TASKS_PATH}: the task strings are not the table's index (index a range): LeRobot "
+        "looks tasks up in the index, and item['task'] would be a row number",
+        f"{STATS_PATH}: no entry for {CAMS[0].key}, timestamp",
+        f"{STATS_PATH}: action lacks q01",
+    ], problems

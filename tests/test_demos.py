@@ -39,8 +39,8 @@ def test_a_demo_is_kept_whole_with_its_scene(demo):
     # The MPC's "max_iter" (its fixed real-time iteration count) is an accepted solve: mpc.ok
     # was 0.0 in every recorded frame while the MPC flew fine.
     table = pq.read_table(data_path(out, 0))
-    ok = np.concatenate(table.column("mpc.ok").to_numpy(zero_copy_only=False))
-    solve_ms = np.concatenate(table.column("mpc.solve_ms").to_numpy(zero_copy_only=False))
+    ok = table.column("mpc.ok").to_numpy()
+    solve_ms = table.column("mpc.solve_ms").to_numpy()
     assert ok.mean() == 1.0 and (solve_ms > 0).all()
 
 
@@ -129,8 +129,8 @@ def test_recorded_solver_status_matches_the_controllers_own_count(tmp_path, monk
     assert mpc.solves_refused > 0.1 * mpc.solves
 
     table = pq.read_table(data_path(out, 0))
-    ok = np.concatenate(table.column("mpc.ok").to_numpy(zero_copy_only=False))
-    status = np.concatenate(table.column("mpc.status").to_numpy(zero_copy_only=False))
+    ok = table.column("mpc.ok").to_numpy()
+    status = table.column("mpc.status").to_numpy()
     names = [SOLVER_STATUSES[int(k)] for k in status]
     # Rows are every other tick of the controller's: its fraction within two rows' share.
     assert abs(ok.mean() - accepted) < 2 / len(ok)

@@ -56,7 +56,7 @@ def test_records_commanded_action_measured_state_and_both_cameras(link, tmp_path
     assert np.allclose(action, [0.4, 0.1, 1.1, 1.0, 0.0, 0.0, 0.0, 0.25])
     state = np.stack(t.column("observation.state").to_numpy(zero_copy_only=False))
     assert np.ptp(state[:, 2]) > 0 and not np.allclose(state[:, :3], COMMAND.pos, atol=1e-3)
-    modes = [MODES[int(m[0])] for m in t.column("mode").to_pylist()]
+    modes = [MODES[int(m)] for m in t.column("mode").to_pylist()]  # shape [1]: a scalar
     assert modes[-1] == "ESTOP" and modes[0] != "ESTOP"
     events = json.loads(pq.read_table(tmp_path / EPISODES_PATH).column("events")[0].as_py())
     assert any(e["kind"] == "estop" for e in events), events

@@ -3,7 +3,8 @@
 The check reads every file: per episode, the data rows (count, contiguous frame and global
 indices, timestamps = frame_index / fps within 1e-4 s, episode and task indices) and each
 camera's video (it decodes, its frame count equals the data rows, its timestamps match).
-Each inconsistency is one line naming the file and what is wrong.
+Each inconsistency is one line naming the file and what is wrong; so is each point where
+LeRobot's loader would read the dataset otherwise than it was meant (``conformance``).
 """
 
 from __future__ import annotations
@@ -12,6 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+from flyinghand.groundstation.dataset.conformance import (
+    column_problems,
+    stats_problems,
+    tasks_problems,
+)
 from flyinghand.groundstation.dataset.layout import (
     EPISODES_PATH,
     TASKS_PATH,
@@ -92,7 +98,6 @@ def check_dataset(root: str | Path) -> list[str]:
     problems: list[str] = []
     episodes = _episodes(root)
     videos = [k for k, f in info["features"].items() if f["dtype"] == "video"]
-    images = {k: f["shape"] for k, f in info["features"].items() if f["dtype"] == "image"}
     if info["total_episodes"] != len(episodes):
         problems.append(
             f"meta/info.json: total_episodes {info['total_episodes']}, "
@@ -110,9 +115,11 @@ def check_dataset(root: str | Path) -> list[str]:
                 f"{ep['dataset_to_index']}), expected [{expected_start}, {expected_start + n})"
             )
         expected_start += n
-        problems += _check_data(root, idx, n, ep["dataset_from_index"], fps, images)
+        problems += _check_data(root, idx, n, ep["dataset_from_index"], fps, info["features"])
         for key in videos:
             problems += _check_video(root, key, idx, n, fps)
+    if episodes:
+        problems += tasks_problems(root) + stats_problems(root, info["features"])
     if info["total_frames"] != expected_start:
         problems.append(
             f"meta/info.json: total_frames {info['total_frames']}, episodes sum to {expected_start}"
@@ -120,9 +127,8 @@ def check_dataset(root: str | Path) -> list[str]:
     return problems
 
 
-def _check_data(
-    root: Path, idx: int, n: int, start: int, fps: int, images: dict[str, list[int]]
-) -> list[str]:
+def _check_data(root: Path, idx: int, n: int, start: int, fps: int, features: dict) -> list[str]:
+    images = {k: f["shape"] for k, f in features.items() if f["dtype"] == "image"}
     path = data_path(root, idx)
     name = path.relative_to(root)
     if not path.exists():
@@ -153,6 +159,7 @@ def _check_data(
         out.append(f"{name}: index is not {start}..{start + n - 1}")
     for key, shape in images.items():
         out += _check_images(t, name, key, shape)
+    out += column_problems(name, t, features)
     return out
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import av
 import cv2
 import numpy as np
+from flyinghand.groundstation.dataset.stats import IMAGE_SAMPLE_EVERY, ImageStats
 
 ENCODERS = {
     "h264": (
@@ -66,6 +67,8 @@ class VideoEncoder:
         self._queue: queue.Queue[bytes | np.ndarray | None] = queue.Queue(maxsize=depth)
         self.frames = 0
         self.dropped = 0
+        self.image_stats = ImageStats()
+        """Of every IMAGE_SAMPLE_EVERY-th frame, as encoded (complete after ``close``)."""
         self._error: Exception | None = None
         self._thread = threading.Thread(target=self._run, name=f"encode-{path.name}", daemon=True)
         self._thread.start()
@@ -98,6 +101,8 @@ class VideoEncoder:
                     last = (item, rgb)
                 if rgb.shape[:2] != (self.height, self.width):
                     rgb = cv2.resize(rgb, (self.width, self.height))
+                if self.frames % IMAGE_SAMPLE_EVERY == 0:
+                    self.image_stats.add(rgb)
                 frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
                 frame.pts = self.frames
                 self._container.mux(self._stream.encode(frame))

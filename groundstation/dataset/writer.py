@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -25,6 +26,7 @@ from flyinghand.groundstation.dataset.layout import (
     CODEBASE_VERSION,
     DATA_PATH,
     EPISODES_PATH,
+    INDEX_FEATURES,
     INFO_PATH,
     STAGING,
     STATS_PATH,
@@ -41,7 +43,13 @@ from flyinghand.groundstation.dataset.layout import (
     video_path,
     write_json_atomic,
 )
-from flyinghand.groundstation.dataset.stats import merge_stats, vector_stats
+from flyinghand.groundstation.dataset.stats import (
+    IMAGE_SAMPLE_EVERY,
+    STAT_NAMES,
+    ImageStats,
+    merge_stats,
+    vector_stats,
+)
 from flyinghand.groundstation.dataset.video import VideoEncoder
 
 IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
@@ -65,6 +73,46 @@ def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
     tmp = path.with_suffix(".parquet.tmp")
     pq.write_table(table, tmp)
     tmp.replace(path)
+
+
+def tasks_table(tasks: list[str]) -> pa.Table:
+    """``meta/tasks.parquet``: a ``task_index`` column indexed by the task string, with the
+    pandas metadata that makes pandas (LeRobot's reader) restore that index: LeRobot looks a
+    task up in the index and returns the index entry as ``item["task"]``."""
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": tasks})
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [],
+        "columns": [
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {
+                "name": "task",
+                "field_name": "task",
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            },
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+
+
+def _vector_column(values: np.ndarray) -> pa.Array:
+    """(N, D) float32 -> a parquet column as LeRobot's features give it: a plain float for
+    shape [1], a fixed-size list otherwise."""
+    if values.shape[1] == 1:
+        return pa.array(values[:, 0], pa.float32())
+    return pa.FixedSizeListArray.from_arrays(
+        pa.array(values.reshape(-1), pa.float32()), values.shape[1]
+    )
 
 
 def _unstage(staging: Path) -> None:
@@ -254,12 +302,7 @@ class DatasetWriter:
         task_index = self.tasks.index(ep.task)
         start = self.total_frames
         frame_index = np.arange(n, dtype=np.int64)
-        data = {
-            key: pa.FixedSizeListArray.from_arrays(
-                pa.array(np.stack(col).reshape(-1), pa.float32()), self.vector_size[key]
-            )
-            for key, col in ep.columns.items()
-        }
+        data = {key: _vector_column(np.stack(col)) for key, col in ep.columns.items()}
         for key, jpegs in ep.images.items():
             data[key] = pa.array([{"bytes": b, "path": None} for b in jpegs], IMAGE_TYPE)
         data |= {
@@ -291,8 +334,8 @@ class DatasetWriter:
             row[f"videos/{c.key}/file_index"] = loc["file_index"]
             row[f"videos/{c.key}/from_timestamp"] = 0.0
             row[f"videos/{c.key}/to_timestamp"] = n / self.fps
-        for key, col in ep.columns.items():
-            for stat, value in vector_stats(np.stack(col)).items():
+        for key, stats in self._episode_stats(ep, data).items():
+            for stat, value in stats.items():
                 row[f"stats/{key}/{stat}"] = value
         # Files first, the episodes table last: until the table names the episode, its files
         # are orphans that a reopen removes.
@@ -309,15 +352,27 @@ class DatasetWriter:
         self._active = None
         return index
 
+    def _episode_stats(self, ep: EpisodeRecorder, data: dict[str, pa.Array]) -> dict[str, dict]:
+        """Every feature's stats for this episode (``dataset.stats``)."""
+        out = {key: vector_stats(np.stack(col)) for key, col in ep.columns.items()}
+        for key in INDEX_FEATURES:
+            out[key] = vector_stats(data[key].to_numpy())
+        for key, enc in ep.encoders.items():
+            out[key] = enc.image_stats.stats()
+        for key, jpegs in ep.images.items():
+            sampled = ImageStats()
+            for jpeg in jpegs[::IMAGE_SAMPLE_EVERY]:
+                bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_REDUCED_COLOR_4)
+                sampled.add(bgr[:, :, ::-1], stride=1)  # decoded at a quarter: IMAGE_STRIDE
+            out[key] = sampled.stats()
+        return out
+
     # --- meta ------------------------------------------------------------------------------
     def _write_meta(self) -> None:
         if self.episodes:
             _write_parquet_atomic(pa.Table.from_pylist(self.episodes), self.root / EPISODES_PATH)
         if self.tasks:
-            _write_parquet_atomic(
-                pa.table({"task": self.tasks, "task_index": list(range(len(self.tasks)))}),
-                self.root / TASKS_PATH,
-            )
+            _write_parquet_atomic(tasks_table(self.tasks), self.root / TASKS_PATH)
         n = len(self.episodes)
         info = {
             "codebase_version": CODEBASE_VERSION,
@@ -336,13 +391,13 @@ class DatasetWriter:
         }
         write_json_atomic(self.root / INFO_PATH, info)
         stats = {
-            v.key: merge_stats(
+            key: merge_stats(
                 [
-                    {s: e[f"stats/{v.key}/{s}"] for s in ("min", "max", "mean", "std", "count")}
+                    {s: e[f"stats/{key}/{s}"] for s in STAT_NAMES if f"stats/{key}/{s}" in e}
                     for e in self.episodes
                 ]
             )
-            for v in self.vectors
-            if self.episodes
+            for key in self.features
+            if self.episodes and all(f"stats/{key}/mean" in e for e in self.episodes)
         }
         write_json_atomic(self.root / STATS_PATH, stats)
