@@ -304,6 +304,25 @@ def _parser() -> argparse.ArgumentParser:
     )
     dem.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     dem.add_argument("--episodes", type=int, default=3, help="episodes per task")
+    learn = bench_sub.add_parser(
+        "learning",
+        help="success on unseen scenes: scripted demos -> ACT training -> eval, per task",
+        description="Per task: scripted demos (seeds 0..N-1, JPEG), the ACT config trained "
+        "for a fixed number of steps, trials on unseen seeds; success and crash rates, time "
+        "to success, the task's own figure, wall time per stage. Paper protocol on a GPU: "
+        "--config paper --device cuda --demos 50 --trials 50.",
+    )
+    learn.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    learn.add_argument("--tasks", default="all", help="comma-separated task names, or all")
+    learn.add_argument("--config", default="tiny", help="ACT config (tiny, paper)")
+    learn.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    learn.add_argument("--demos", type=int, default=30, help="scripted demos per task")
+    learn.add_argument("--steps", type=int, default=3000, help="training steps per task")
+    learn.add_argument("--batch", type=int, default=None, help="batch size (default: config's)")
+    learn.add_argument("--trials", type=int, default=20, help="eval trials per task")
+    learn.add_argument("--eval-seed", type=int, default=5000, help="first unseen eval seed")
+    learn.add_argument("--out", metavar="DIR", help="where demos, runs and evals go (default tmp)")
+    learn.add_argument("--no-progress", action="store_true", help="no progress bars")
     seek = bench_sub.add_parser(
         "seek",
         help="a video dataset sample's random-access read time at several keyframe intervals",
@@ -443,6 +462,10 @@ COMMANDS: dict[str, tuple[str, str | None]] = {
     "bench demos": ("flyinghand.groundstation.demos:run_bench_demos", None),
     "bench twin": ("flyinghand.onboard.bench.twin:run_bench_twin", None),
     "bench tracking": ("flyinghand.onboard.bench.tracking:run_bench_tracking", "bench"),
+    "bench learning": (
+        "flyinghand.groundstation.autopilot.learnbench:run_bench_learning",
+        "autopilot",
+    ),
     "bench seek": ("flyinghand.groundstation.dataset.seekbench:run_bench_seek", None),
     "bench recording": ("flyinghand.groundstation.dataset.bench:run_bench_recording", None),
     "bench link": ("flyinghand.onboard.bench.link:run_bench_link", None),

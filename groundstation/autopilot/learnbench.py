@@ -1,0 +1,127 @@
+"""``flyinghand bench learning``: success on unseen scenes, end to end, per task.
+
+For each task: ``--demos`` scripted demonstrations (seeds 0..N-1, both cameras, recorded as
+JPEG like ``flyinghand demos --images jpeg``), the ACT config trained for ``--steps`` steps
+(``flyinghand train``), then ``--trials`` closed-loop trials on unseen seeds (``--eval-seed``
+on, default 5000; ``flyinghand eval``). Printed per task: demos kept, success rate, crash
+rate, median time to success, the task's own figure, and the wall time of each stage.
+Everything lands under ``--out`` (one folder per task: demos, run, eval), so a run can be
+read again, trained further (``flyinghand train --resume``) or evaluated with other options.
+
+The GPU protocol is the same command with the paper's sizes:
+``flyinghand bench learning --config paper --device cuda --demos 50 --trials 50``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from flyinghand.shared.benchreport import report
+
+
+def learn_task(
+    task: str,
+    out: Path,
+    *,
+    config: str,
+    demos: int,
+    steps: int,
+    trials: int,
+    eval_seed: int,
+    device: str,
+    batch: int | None,
+    progress: bool,
+) -> dict[str, float | int | str]:
+    """One task through demos -> train -> eval; its figures, keyed ``<task>_...``."""
+    from flyinghand.groundstation.autopilot.config import named_config
+    from flyinghand.groundstation.autopilot.evaluate import evaluate
+    from flyinghand.groundstation.autopilot.policy import BEST, ACTPolicy
+    from flyinghand.groundstation.autopilot.train import train
+    from flyinghand.groundstation.demos import generate_demos
+
+    fig: dict[str, float | int | str] = {}
+    t0 = time.perf_counter()
+    dataset = out / task / "demos"
+    summary = generate_demos(task, demos, dataset, seed=0, progress=progress, image_format="jpeg")
+    fig[f"{task}_demos_kept"] = summary.kept
+    fig[f"{task}_demos_s"] = time.perf_counter() - t0
+    if summary.kept == 0:
+        raise ValueError(f"{task}: none of {demos} scripted demos succeeded: nothing to train on")
+
+    t0 = time.perf_counter()
+    cfg = named_config(config, **({"batch": batch} if batch else {}))
+    run = out / task / "run"
+    trained = train(dataset, run, cfg, steps, device=device, progress=progress)
+    fig[f"{task}_train_s"] = time.perf_counter() - t0
+    fig[f"{task}_train_steps"] = trained.steps
+    fig[f"{task}_best_val_l1"] = trained.best_loss
+
+    t0 = time.perf_counter()
+    policy = ACTPolicy.load(run / BEST, device=device)
+    results = evaluate(
+        policy, task, trials, seed=eval_seed, out=out / task / "eval", videos=0, progress=progress
+    )
+    fig[f"{task}_eval_s"] = time.perf_counter() - t0
+    ok = [r for r in results if r.success]
+    fig[f"{task}_success_rate"] = len(ok) / len(results)
+    fig[f"{task}_crash_rate"] = sum(r.crashed for r in results) / len(results)
+    times = [r.success_time_s for r in ok if r.success_time_s is not None]
+    fig[f"{task}_time_to_success_s_median"] = float(np.median(times)) if times else float("nan")
+    first = next(iter(results[0].metrics), None)  # the task's own figure (Task.metrics)
+    if first is not None:
+        fig[f"{task}_{first}_median"] = float(np.median([r.metrics[first] for r in results]))
+    return fig
+
+
+def run_bench_learning(args: argparse.Namespace) -> int:
+    from flyinghand.groundstation.autopilot.config import named_config
+    from flyinghand.onboard.twin.tasks import TASKS
+
+    tasks = list(TASKS) if args.tasks == "all" else args.tasks.split(",")
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ValueError(f"--tasks: unknown {', '.join(unknown)} (have: {', '.join(TASKS)})")
+    for name, value in (
+        ("--demos", args.demos),
+        ("--steps", args.steps),
+        ("--trials", args.trials),
+    ):
+        if value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    named_config(args.config)  # an unknown config fails before any demo is flown
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device cuda: no CUDA device here (torch {torch.__version__})")
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fh-bench-learning-"))
+    figures: dict[str, float | int | str] = {
+        "config": args.config,
+        "device": args.device,
+        "demos": args.demos,
+        "train_steps": args.steps,
+        "trials": args.trials,
+        "eval_seeds": f"{args.eval_seed}..{args.eval_seed + args.trials - 1}",
+    }
+    t0 = time.perf_counter()
+    for task in tasks:
+        figures |= learn_task(
+            task,
+            out,
+            config=args.config,
+            demos=args.demos,
+            steps=args.steps,
+            trials=args.trials,
+            eval_seed=args.eval_seed,
+            device=args.device,
+            batch=args.batch,
+            progress=not args.no_progress,
+        )
+    figures["wall_s"] = time.perf_counter() - t0
+    report("learning", figures, args.json)
+    print(f"runs: {out}")
+    return 0
