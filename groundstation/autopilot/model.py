@@ -152,8 +152,9 @@ def l1_by_group(
     err = torch.abs(pred - target) * valid
     steps = valid.sum().clamp(min=1)
     l1 = err.sum() / (steps * pred.shape[-1])
+    seen = err.detach()  # reported, not trained on
     groups = {
-        name: float(err[..., cols].sum() / (steps * (cols.stop - cols.start)))
+        name: float(seen[..., cols].sum() / (steps * (cols.stop - cols.start)))
         for name, cols in ACTION_GROUPS.items()
     }
     return l1, groups
