@@ -96,6 +96,38 @@ def demo_dataset(tmp_path_factory):
     return out
 
 
+def recorded_rows(root, episode: int = 0) -> tuple[dict[str, list], dict[str, list[bytes]]]:
+    """A recorded episode's vector columns (``recorder.VECTORS`` key -> one value per row) and
+    camera JPEGs (feature key -> one JPEG per row)."""
+    import pyarrow.parquet as pq
+    from flyinghand.groundstation.dataset.layout import data_path
+    from flyinghand.groundstation.recorder import VECTORS
+
+    table = pq.read_table(data_path(root, episode))
+    values = {v.key: table.column(v.key).to_pylist() for v in VECTORS}
+    cams = [k for k in table.column_names if k.startswith("observation.images.")]
+    return values, {k: [v["bytes"] for v in table.column(k).to_pylist()] for k in cams}
+
+
+def rerecord(root, rows, episodes, image_format: str = "video"):
+    """A new dataset at ``root`` from ``recorded_rows``, through the recorder's writer: one
+    episode per (task, row range) in ``episodes``. Returns ``root``."""
+    from flyinghand.groundstation.dataset.writer import DatasetWriter
+    from flyinghand.groundstation.recorder import FPS, VECTORS, camera_features
+
+    values, jpegs = rows
+    shape = {k.rsplit(".", 1)[-1]: (480, 640) for k in jpegs}
+    writer = DatasetWriter(
+        root, fps=FPS, vectors=VECTORS, videos=camera_features(shape), image_format=image_format
+    )
+    for task, span in episodes:
+        ep = writer.start_episode(task)
+        for i in span:
+            ep.add_frame({k: v[i] for k, v in values.items()}, {k: j[i] for k, j in jpegs.items()})
+        ep.keep(success=True)
+    return root
+
+
 @pytest.fixture(scope="session")
 def tiny_policy_run(demo_dataset, tmp_path_factory):
     """The ``tiny`` ACT config trained on the two demonstrations (overfit on purpose)."""

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import OVERFIT_SEEDS, OVERFIT_TASK
+from conftest import OVERFIT_SEEDS, OVERFIT_TASK, recorded_rows, rerecord
 from flyinghand.groundstation.autopilot.config import ACTConfig, named_config
 from flyinghand.groundstation.autopilot.features import from_policy, to_policy
 from flyinghand.groundstation.autopilot.model import ACT, act_loss
@@ -273,24 +273,20 @@ def _training_inputs(trainer, row: int):
     return images, state
 
 
-def _recorded(root, episode: int = 0):
-    import pyarrow.parquet as pq
-    from flyinghand.groundstation.dataset.layout import data_path
-
-    table = pq.read_table(data_path(root, episode))
-    cams = {k: k.rsplit(".", 1)[-1] for k in table.column_names if k.startswith("observation.im")}
-    jpegs = {n: [v["bytes"] for v in table.column(k).to_pylist()] for k, n in cams.items()}
-    return table, jpegs
+def _flight_inputs(policy, rows, row: int):
+    """What the policy sees in flight for recorded row ``row``: the camera's own JPEGs."""
+    values, jpegs = rows
+    by_camera = {k.rsplit(".", 1)[-1]: j[row] for k, j in jpegs.items()}
+    return policy.inputs(by_camera, np.array(values["observation.state"][row]))
 
 
 @pytest.mark.parametrize("row", [0, 137, 300])
 def test_training_sees_what_flight_sees_for_a_recorded_jpeg_frame(demo_dataset, row):
     """Same decode path, size and normalisation: the tensors are equal, both cameras."""
     trainer = _trainer_for(demo_dataset)
-    policy = trainer.policy({})
-    table, jpegs = _recorded(demo_dataset)
-    state8 = np.array(table.column("observation.state").to_pylist()[row])
-    flight_images, flight_state = policy.inputs({n: j[row] for n, j in jpegs.items()}, state8)
+    flight_images, flight_state = _flight_inputs(
+        trainer.policy({}), recorded_rows(demo_dataset), row
+    )
     train_images, train_state = _training_inputs(trainer, row)
     assert flight_images.shape == train_images.shape == (1, 2, 3, *TINY.image_hw)
     assert torch.equal(flight_images, train_images)
@@ -302,27 +298,12 @@ def test_training_sees_what_flight_sees_for_a_recorded_jpeg_frame(demo_dataset, 
 def test_training_from_video_sees_flights_frame_up_to_the_codec(demo_dataset, tmp_path):
     """The same frames recorded as H.264 instead: training decodes the MP4, flight the
     camera's JPEG; after the one shared resize they differ only by the codecs' noise."""
-    from flyinghand.groundstation.dataset.writer import DatasetWriter
-    from flyinghand.groundstation.recorder import FPS, VECTORS, camera_features
-
-    table, jpegs = _recorded(demo_dataset)
-    n = 60
-    writer = DatasetWriter(
-        tmp_path / "video",
-        fps=FPS,
-        vectors=VECTORS,
-        videos=camera_features({c: (480, 640) for c in jpegs}),
-    )
-    ep = writer.start_episode("peg")
-    for i in range(n):
-        values = {v.key: table.column(v.key).to_pylist()[i] for v in VECTORS}
-        ep.add_frame(values, {f"observation.images.{c}": j[i] for c, j in jpegs.items()})
-    ep.keep(success=True)
+    rows, n = recorded_rows(demo_dataset), 60
+    rerecord(tmp_path / "video", rows, [("peg", range(n))])
     trainer = _trainer_for(tmp_path / "video")
     policy = trainer.policy({})
     for row in (0, 31, n - 1):
-        state8 = np.array(table.column("observation.state").to_pylist()[row])
-        flight, _ = policy.inputs({c: j[row] for c, j in jpegs.items()}, state8)
+        flight, _ = _flight_inputs(policy, rows, row)
         train, _ = _training_inputs(trainer, row)
         diff = (flight - train).abs()
         assert diff.mean() < 0.03, float(diff.mean())  # ~0.5 % of the normalised range
@@ -332,24 +313,9 @@ def test_training_from_video_sees_flights_frame_up_to_the_codec(demo_dataset, tm
 def test_training_on_five_episodes_validates_on_a_held_out_one(demo_dataset, tmp_path):
     """Five episodes or more get a validation split (its indices once crashed train.json)."""
     from flyinghand.groundstation.autopilot.train import train
-    from flyinghand.groundstation.dataset.writer import DatasetWriter
-    from flyinghand.groundstation.recorder import FPS, VECTORS, camera_features
 
-    table, jpegs = _recorded(demo_dataset)
-    root = tmp_path / "five"
-    writer = DatasetWriter(
-        root,
-        fps=FPS,
-        vectors=VECTORS,
-        videos=camera_features({c: (480, 640) for c in jpegs}),
-        image_format="jpeg",
-    )
-    for e in range(5):
-        ep = writer.start_episode("peg")
-        for i in range(40 * e, 40 * e + 40):
-            values = {v.key: table.column(v.key).to_pylist()[i] for v in VECTORS}
-            ep.add_frame(values, {f"observation.images.{c}": j[i] for c, j in jpegs.items()})
-        ep.keep(success=True)
+    spans = [("peg", range(40 * e, 40 * e + 40)) for e in range(5)]
+    root = rerecord(tmp_path / "five", recorded_rows(demo_dataset), spans, "jpeg")
     result = train(root, tmp_path / "run", TINY, 4, eval_every=2, progress=False)
     stored = json.loads((tmp_path / "run" / "train.json").read_text())
     assert len(stored["val_episodes"]) == 1 and len(stored["train_episodes"]) == 4

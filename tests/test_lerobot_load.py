@@ -19,11 +19,10 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from conftest import recorded_rows, rerecord
 from flyinghand.groundstation.dataset.check import check_dataset
 from flyinghand.groundstation.dataset.layout import data_path, video_path
 from flyinghand.groundstation.dataset.video import read_frames
-from flyinghand.groundstation.dataset.writer import DatasetWriter
-from flyinghand.groundstation.recorder import FPS, VECTORS, camera_features
 
 ROOT = Path(__file__).resolve().parents[1]
 VENV_PYTHON = ROOT / "build" / "lerobot-venv" / "bin" / "python"
@@ -33,24 +32,12 @@ ROWS = 30
 
 @pytest.fixture(scope="module")
 def recorded(demo_dataset):
-    table = pq.read_table(data_path(demo_dataset, 0))
-    cams = [k for k in table.column_names if k.startswith("observation.images.")]
-    jpegs = {k: [v["bytes"] for v in table.column(k).to_pylist()] for k in cams}
-    values = {v.key: table.column(v.key).to_pylist() for v in VECTORS}
-    return values, jpegs
+    return recorded_rows(demo_dataset)
 
 
 def _write(root: Path, recorded, image_format: str) -> Path:
-    values, jpegs = recorded
-    shape = {k.rsplit(".", 1)[-1]: (480, 640) for k in jpegs}
-    writer = DatasetWriter(
-        root, fps=FPS, vectors=VECTORS, videos=camera_features(shape), image_format=image_format
-    )
-    for e, task in enumerate(TASKS):
-        ep = writer.start_episode(task)
-        for i in range(e * ROWS, (e + 1) * ROWS):
-            ep.add_frame({k: v[i] for k, v in values.items()}, {k: j[i] for k, j in jpegs.items()})
-        ep.keep(success=True)
+    spans = [(task, range(e * ROWS, (e + 1) * ROWS)) for e, task in enumerate(TASKS)]
+    rerecord(root, recorded, spans, image_format)
     assert check_dataset(root) == []
     return root
 

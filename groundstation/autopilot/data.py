@@ -80,6 +80,7 @@ def load_episodes(
     cams = camera_keys(root)
     if not cams:
         raise DatasetError(f"{root} has no camera features: ACT needs images")
+    decoded = hw[0] * hw[1] * 3 <= KEEP_DECODED_BYTES
     out = []
     for idx in wanted:
         table = pq.read_table(data_path(root, idx))
@@ -90,7 +91,6 @@ def load_episodes(
         state = np.array(table.column(STATE_KEY).to_pylist(), float)
         if not (np.all(np.isfinite(action)) and np.all(np.isfinite(state))):
             raise DatasetError(f"episode {idx}: non-finite action or state values")
-        decoded = hw[0] * hw[1] * 3 <= KEEP_DECODED_BYTES
         images: dict[str, np.ndarray | list[bytes]] = {}
         for key in cams:
             if info["features"][key]["dtype"] == "image":

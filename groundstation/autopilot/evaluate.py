@@ -106,7 +106,7 @@ def summary(results: list[EpisodeResult], wall_s: float) -> dict[str, float | in
         figures["time_to_success_s_median"] = float(
             np.median([r.success_time_s for r in ok if r.success_time_s is not None])
         )
-    for key in dict.fromkeys(k for r in results for k in r.metrics):  # task's first
+    for key in dict.fromkeys(k for r in results for k in r.metrics):  # the task's own first
         values = [r.metrics[key] for r in results if key in r.metrics]
         figures[f"{key}_median"] = float(np.median(values))
     figures["wall_s"] = wall_s

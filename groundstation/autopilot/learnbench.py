@@ -15,11 +15,11 @@ The GPU protocol is the same command with the paper's sizes:
 from __future__ import annotations
 
 import argparse
+import math
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 from flyinghand.shared.benchreport import report
 
 
@@ -38,7 +38,7 @@ def learn_task(
 ) -> dict[str, float | int | str]:
     """One task through demos -> train -> eval; its figures, keyed ``<task>_...``."""
     from flyinghand.groundstation.autopilot.config import named_config
-    from flyinghand.groundstation.autopilot.evaluate import evaluate
+    from flyinghand.groundstation.autopilot.evaluate import evaluate, summary
     from flyinghand.groundstation.autopilot.policy import BEST, ACTPolicy
     from flyinghand.groundstation.autopilot.train import train
     from flyinghand.groundstation.demos import generate_demos
@@ -46,10 +46,10 @@ def learn_task(
     fig: dict[str, float | int | str] = {}
     t0 = time.perf_counter()
     dataset = out / task / "demos"
-    summary = generate_demos(task, demos, dataset, seed=0, progress=progress, image_format="jpeg")
-    fig[f"{task}_demos_kept"] = summary.kept
+    demo_run = generate_demos(task, demos, dataset, seed=0, progress=progress, image_format="jpeg")
+    fig[f"{task}_demos_kept"] = demo_run.kept
     fig[f"{task}_demos_s"] = time.perf_counter() - t0
-    if summary.kept == 0:
+    if demo_run.kept == 0:
         raise ValueError(f"{task}: none of {demos} scripted demos succeeded: nothing to train on")
 
     t0 = time.perf_counter()
@@ -66,14 +66,13 @@ def learn_task(
         policy, task, trials, seed=eval_seed, out=out / task / "eval", videos=0, progress=progress
     )
     fig[f"{task}_eval_s"] = time.perf_counter() - t0
-    ok = [r for r in results if r.success]
-    fig[f"{task}_success_rate"] = len(ok) / len(results)
-    fig[f"{task}_crash_rate"] = sum(r.crashed for r in results) / len(results)
-    times = [r.success_time_s for r in ok if r.success_time_s is not None]
-    fig[f"{task}_time_to_success_s_median"] = float(np.median(times)) if times else float("nan")
+    scored = summary(results, fig[f"{task}_eval_s"])  # what ``flyinghand eval`` prints
+    fig[f"{task}_success_rate"] = scored["success_rate"]
+    fig[f"{task}_crash_rate"] = scored["crashes"] / scored["trials"]
+    fig[f"{task}_time_to_success_s_median"] = scored.get("time_to_success_s_median", math.nan)
     first = next(iter(results[0].metrics), None)  # the task's own figure (Task.metrics)
     if first is not None:
-        fig[f"{task}_{first}_median"] = float(np.median([r.metrics[first] for r in results]))
+        fig[f"{task}_{first}_median"] = scored[f"{first}_median"]
     return fig
 
 

@@ -42,13 +42,18 @@ def constant_columns(actions: np.ndarray) -> list[str]:
     ]
 
 
+def constant_groups(columns: list[str]) -> set[str]:
+    """The action groups all of whose columns are in ``columns`` (constant ones)."""
+    return {g for g, cols in ACTION_GROUPS.items() if set(COLUMNS[cols]) <= set(columns)}
+
+
 def constant_summary(columns: list[str]) -> list[str]:
     """One line per action group with constant columns: whole groups by name."""
+    whole = constant_groups(columns)
     lines = []
     for group, cols in ACTION_GROUPS.items():
-        names = COLUMNS[cols]
-        same = [c for c in names if c in columns]
-        if len(same) == len(names):
+        same = [c for c in COLUMNS[cols] if c in columns]
+        if group in whole:
             lines.append(f"{group} constant in this dataset: not learned")
         elif same:
             lines.append(f"{group}: {', '.join(same)} constant in this dataset: not learned")
@@ -300,9 +305,10 @@ def train(
     by_index = {e.index: e for e in episodes}
     train_eps = [by_index[i] for i in train_idx]
     state_norm = Normalizer.fit(np.concatenate([e.state for e in train_eps]), cfg.std_floor)
-    action_norm = Normalizer.fit(np.concatenate([e.action for e in train_eps]), cfg.std_floor)
-    constant = constant_columns(np.concatenate([e.action for e in train_eps]))
-    constant_groups = {g for g, c in ACTION_GROUPS.items() if set(COLUMNS[c]) <= set(constant)}
+    actions = np.concatenate([e.action for e in train_eps])
+    action_norm = Normalizer.fit(actions, cfg.std_floor)
+    constant = constant_columns(actions)
+    learned = [g for g in GROUPS if g not in constant_groups(constant)]  # in the progress bar
     train_ds = ChunkDataset(train_eps, cfg.chunk, cfg.image_hw)
     val_ds = (
         ChunkDataset([by_index[i] for i in val_idx], cfg.chunk, cfg.image_hw) if val_idx else None
@@ -357,7 +363,7 @@ def train(
             mean = {k: float(np.mean([p[k] for p in recent])) for k in ("loss", *GROUPS)}
             bar.set_postfix(
                 loss=f"{mean['loss']:.4f}",
-                **{g[:3]: f"{mean[g]:.4f}" for g in GROUPS if g not in constant_groups},
+                **{g[:3]: f"{mean[g]:.4f}" for g in learned},
                 best=f"{best_loss:.4f}",
             )
             if trainer.step % eval_every == 0 or trainer.step == steps:
