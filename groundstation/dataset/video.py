@@ -32,8 +32,8 @@ both."""
 KEYFRAME_INTERVAL = 10
 """Frames from one keyframe to the next (FFmpeg's gop_size; the encoder may add more at scene
 cuts). A random frame decodes from the keyframe before it: at most this many packets. Chosen
-from ``flyinghand bench seek`` (README "Recorded data"): FFmpeg's default (250) made one
-random frame cost ~125 decodes; 10 brings it near a JPEG's cost for a modest size increase."""
+from ``flyinghand bench seek`` (README "Recording episodes"): FFmpeg's default (250) made one
+random frame cost ~105 decodes; 10 brings it near a JPEG's cost for a modest size increase."""
 ENCODER_NICE = 10
 """Encoder threads run at this niceness (Linux: per thread): a lagging encoder only makes the
 recorder wait, a starved control loop would fly worse."""
