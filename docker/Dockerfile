@@ -8,7 +8,7 @@ FROM ${BASE} AS runtime
 # Mesa for headless EGL rendering of the cameras (software: no GPU in a container by default).
 RUN apt-get update \
  && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 \
-      gcc libc6-dev \
+      gcc libc6-dev libcap2-bin \
  && rm -rf /var/lib/apt/lists/*
 # An extra CA bundle for networks whose TLS to the package index goes through their own CA:
 # put it at docker/extra-ca.crt (git-ignored) before building; without it nothing changes.
@@ -36,13 +36,19 @@ COPY onboard onboard
 COPY groundstation groundstation
 COPY webui webui
 RUN pip install --no-deps . && rm -rf build *.egg-info
+# python-rt: the interpreter with CAP_SYS_NICE as a file capability, so the loop (run as a user)
+# can take SCHED_FIFO where the container is granted the capability (onboard-entrypoint.sh).
+COPY docker/onboard-entrypoint.sh /usr/local/bin/flyinghand-onboard-entrypoint
+RUN py=$(command -v python) \
+ && cp "$(readlink -f "$py")" "$(dirname "$py")/python-rt" \
+ && setcap cap_sys_nice+ep "$(dirname "$py")/python-rt"
 USER flyer
 # The MPC's C code is generated and compiled once per model (cached in the user's home).
 RUN python -c "from flyinghand.onboard.controllers import make_controller as m; from flyinghand.shared.vehicle import load_vehicle_params as p; m('mpc', p())"
 EXPOSE 7447
 HEALTHCHECK --interval=5s --timeout=6s --start-period=60s --retries=6 \
   CMD ["python", "-m", "flyinghand.onboard.health", "--connect", "tcp/127.0.0.1:7447"]
-ENTRYPOINT ["flyinghand-onboard"]
+ENTRYPOINT ["flyinghand-onboard-entrypoint"]
 CMD ["--backend", "twin", "--clock", "realtime", "--listen", "tcp/0.0.0.0:7447"]
 
 FROM runtime AS ground

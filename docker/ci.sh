@@ -33,9 +33,19 @@ cleanup() {
 }
 trap cleanup EXIT
 
+# Where the kernel budgets real-time CPU time per cgroup (cgroup v1 with RT group scheduling),
+# a container's SCHED_FIFO is refused unless dockerd hands its cgroup a budget and the container
+# asks for a share (compose's cpu_rt_runtime): the onboard loop then runs at normal priority
+# beside the ground and the cameras' renderers, and drops ticks (68-77 Hz state seen).
+rt_dockerd=()
+if [ -e /sys/fs/cgroup/cpu/cpu.rt_runtime_us ]; then
+  rt_dockerd=(--cpu-rt-runtime=950000)
+  export FLYINGHAND_CPU_RT_RUNTIME=900ms
+fi
 if ! docker info >/dev/null 2>&1; then
   # No default bridge: its 172.17.x addresses would be off-machine traffic here.
-  dockerd --bridge=none --iptables=false --ip6tables=false >/tmp/flyinghand-dockerd.log 2>&1 &
+  dockerd --bridge=none --iptables=false --ip6tables=false "${rt_dockerd[@]}" \
+    >/tmp/flyinghand-dockerd.log 2>&1 &
   dockerd_pid=$!
   for _ in $(seq 60); do docker info >/dev/null 2>&1 && break; sleep 0.5; done
   if ! docker info >/dev/null 2>&1; then
@@ -100,6 +110,11 @@ code=$(python3 -c "import urllib.request as u; print(u.urlopen('http://127.0.0.1
 [ "$code" = 200 ] || { say "the UI answered HTTP $code"; exit 1; }
 say "stack up: onboard healthy (state over Zenoh), UI HTTP 200 on 127.0.0.1:8080"
 
+if ! "${COMPOSE[@]}" logs onboard | grep -q "control loop at SCHED_FIFO"; then
+  say "the onboard loop did not get SCHED_FIFO (a dockerd not started here needs ${rt_dockerd[*]:-no flag}); onboard's log:"
+  "${COMPOSE[@]}" logs --tail 20 onboard
+  exit 1
+fi
 if ! "${COMPOSE[@]}" --profile test run --rm test; then
   say "the flight check failed; onboard's log:"
   "${COMPOSE[@]}" logs --tail 40 onboard

@@ -15,6 +15,12 @@ services:
     build: { <<: *build, target: onboard }
     command: ["--backend", "twin", "--clock", "realtime", "--listen", "tcp/0.0.0.0:7447", "--camera-nice", "10"]
     ports: ["127.0.0.1:7447:7447"]
+    # The loop takes SCHED_FIFO (as on the vehicle): at normal priority the ground and the
+    # cameras' renderers share its core and it drops ticks. CAP_SYS_NICE lets the image's
+    # python-rt take it. Where the kernel budgets real-time time per cgroup (cgroup v1), the
+    # container needs a share too: docker/ci.sh sets it (and dockerd's --cpu-rt-runtime).
+    cap_add: [SYS_NICE]
+    cpu_rt_runtime: ${FLYINGHAND_CPU_RT_RUNTIME:-0ms}
   ground:
     image: flyinghand/ground
     build: { <<: *build, target: ground }
