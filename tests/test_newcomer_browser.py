@@ -146,9 +146,9 @@ def _hold(page, label: str, seconds: float = 1.6) -> None:
     page.mouse.up()
 
 
-def _click(page, label: str) -> None:
+def _click(page, label: str, timeout_s: float = 10) -> None:
     button = page.get_by_role("button", name=label, exact=True)
-    button.wait_for(timeout=10_000)
+    button.wait_for(timeout=timeout_s * 1000)
     x, y = _centre(button)
     page.mouse.click(x, y)
 
@@ -365,8 +365,17 @@ def _fly(browser, s: Sim, w: Watcher) -> None:
             f"no LAND after holding Land (button at {box}; page text: "
             f"{page.inner_text('body')[:1500]!r})"
         ) from None
-    _click(watcher_page, "E-STOP (Esc)")
-    wait_for(lambda: w.mode() is Mode.ESTOP, 5, "ESTOP from the watch-only browser")
+    # The watcher's page answers slowest (a second page rendering in software): in one CI run
+    # its watch-only checks above took 112 s for eight page calls, ~14 s a call, and a 10 s
+    # wait for its E-STOP ran out. Its budget is its own measured pace, not the operator's.
+    t_estop = time.monotonic()
+    try:
+        _click(watcher_page, "E-STOP (Esc)", timeout_s=45)
+    except Exception:
+        _shot(watcher_page, "watcher_estop_not_found")
+        raise
+    wait_for(lambda: w.mode() is Mode.ESTOP, 10, "ESTOP from the watch-only browser")
+    print(f"the watcher's E-STOP: found, pressed and taken in {time.monotonic() - t_estop:.1f} s")
     # The watcher's job is done: close it before the operator's page is read. Two pages
     # rendering in software on two cores starved the operator's page past 10 s once in CI
     # (the vehicle was in ESTOP, the page had not yet drawn it).
