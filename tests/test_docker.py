@@ -30,8 +30,16 @@ def test_the_bridge_and_host_compose_files_describe_one_stack():
     assert bridge.keys() == host.keys() == {"onboard", "ground", "test", "demos"}
     for name in bridge:
         b, h = bridge[name], host[name]
-        for key in ("image", "build", "entrypoint", "profiles", "depends_on", "volumes", "cap_add",
-                    "cpu_rt_runtime"):
+        for key in (
+            "image",
+            "build",
+            "entrypoint",
+            "profiles",
+            "depends_on",
+            "volumes",
+            "cap_add",
+            "cpu_rt_runtime",
+        ):
             assert b.get(key) == h.get(key), (name, key)
         assert h["network_mode"] == "host" and "ports" not in h, name
         assert all(p.startswith("127.0.0.1:") for p in b.get("ports", [])), name
