@@ -173,6 +173,13 @@ def _parser() -> argparse.ArgumentParser:
     tr_.add_argument("--dataset", required=True, metavar="DIR", help="LeRobotDataset v3.0")
     tr_.add_argument("--out", required=True, metavar="RUN", help="run directory")
     tr_.add_argument("--config", choices=["paper", "tiny"], default="paper")
+    tr_.add_argument(
+        "--space",
+        choices=["ee", "joint"],
+        default="ee",
+        help="what the policy observes and commands: the EE pose (the paper's) or the "
+        "whole-body configuration (its joint-space baseline)",
+    )
     tr_.add_argument("--steps", type=int, default=25000, help="gradient steps (default 25000)")
     tr_.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     tr_.add_argument("--batch", type=int, default=None, help="batch size (default: the config's)")
@@ -321,6 +328,12 @@ def _parser() -> argparse.ArgumentParser:
     learn.add_argument("--batch", type=int, default=None, help="batch size (default: config's)")
     learn.add_argument("--trials", type=int, default=20, help="eval trials per task")
     learn.add_argument("--eval-seed", type=int, default=5000, help="first unseen eval seed")
+    learn.add_argument(
+        "--space",
+        default="ee",
+        help="comma-separated action spaces, each trained on the same demos: ee (the "
+        "paper's), joint (its baseline, Table II); e.g. ee,joint",
+    )
     learn.add_argument("--out", metavar="DIR", help="where demos, runs and evals go (default tmp)")
     learn.add_argument("--no-progress", action="store_true", help="no progress bars")
     seek = bench_sub.add_parser(

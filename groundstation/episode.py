@@ -25,6 +25,7 @@ from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import StatusCode
 from flyinghand.shared.pilot import EpisodeEnd, Observation, Pilot
 from flyinghand.shared.pose import EEPose
+from flyinghand.shared.rotations import quat_to_matrix
 from flyinghand.shared.vehicle import VehicleParams
 
 
@@ -122,7 +123,11 @@ def run_episode(
             src = plant if est is None else est
             ee = EEPose(src.ee_pos.copy(), src.ee_R.copy(), float(src.gripper))
             jpegs = {name: img.jpeg for name, img in latest.items()}
-            cmd = pilot.act(Observation(t, ee, task.scene(plant), jpegs))
+            base_R = quat_to_matrix(plant.base_quat) if est is None else est.base_R
+            obs = Observation(
+                t, ee, task.scene(plant), jpegs, src.base_pos.copy(), base_R, src.theta.copy()
+            )
+            cmd = pilot.act(obs)
             run.target(cmd.pos, cmd.quat, cmd.gripper)
             if i == 0:
                 run.mode("track")

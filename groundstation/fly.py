@@ -39,6 +39,7 @@ from flyinghand.shared import messages as msg
 from flyinghand.shared.messages import Mode, StatusCode
 from flyinghand.shared.pilot import EpisodeEnd, Observation, Pilot
 from flyinghand.shared.pose import EEPose, gripper_kept
+from flyinghand.shared.rotations import quat_to_matrix
 from flyinghand.shared.vehicle import default_params
 
 STATE_TIMEOUT_S = 1.0
@@ -305,7 +306,8 @@ class LinkRunner:
             frame = stream.latest
             if isinstance(frame, msg.CameraFrame):
                 images[name] = frame.jpeg
-        return Observation(t, measured(st), scene, images)
+        base = np.array(st.base_pos, float), quat_to_matrix(np.array(st.base_quat, float))
+        return Observation(t, measured(st), scene, images, *base, np.array(st.theta, float))
 
     def _new_statuses(self, seen: int) -> list[msg.Status]:
         n = self.link.status_total - seen

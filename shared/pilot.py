@@ -28,6 +28,12 @@ class Observation:
     (scripted pilots only)."""
     images: Mapping[str, bytes] = field(default_factory=dict)
     """Newest JPEG of each camera, by camera name (learned pilots), when cameras render."""
+    base_pos: Array | None = None
+    """The measured base position (m, W), where the runner has it (joint-space pilots)."""
+    base_R: Array | None = None
+    """...the base attitude R_B^W..."""
+    theta: Array | None = None
+    """...and the arm's joint angles (rad)."""
 
 
 AFTER_SUCCESS_S = 2.0

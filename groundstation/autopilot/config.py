@@ -43,6 +43,9 @@ class ACTConfig:
     """Random-shift augmentation: pad by this many pixels (edge) and crop back, per image."""
     std_floor: float = 1e-2
     """State/action std below this is raised to it (near-constant dims would explode)."""
+    space: str = "ee"
+    """What the policy observes and commands: "ee" (the paper's) or "joint" (its baseline;
+    ``spaces``)."""
 
     def to_dict(self) -> dict:
         d = asdict(self)

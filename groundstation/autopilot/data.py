@@ -24,6 +24,13 @@ from flyinghand.groundstation.autopilot.features import (
     encode_camera,
     to_policy,
 )
+from flyinghand.groundstation.autopilot.spaces import (
+    EE,
+    JOINT,
+    Space,
+    command_lag_rows,
+    joint_actions,
+)
 from flyinghand.groundstation.dataset.layout import (
     EPISODES_PATH,
     DatasetError,
@@ -35,6 +42,8 @@ from flyinghand.groundstation.dataset.video import read_frames
 
 ACTION_KEY = "action"
 STATE_KEY = "observation.state"
+BASE_KEY = "observation.base_pose"
+JOINTS_KEY = "observation.joints"
 
 
 @dataclass
@@ -47,6 +56,8 @@ class Episode:
     images: dict[str, np.ndarray | list[bytes]]
     """camera key -> (N, H, W, 3) uint8 frames at the model's resolution, or N JPEGs (any
     size) decoded per sample (``image``)."""
+    lag_rows: int = 0
+    """Joint space: the command lag its actions are read at (``spaces.command_lag_rows``)."""
 
     def image(self, key: str, t: int, hw: tuple[int, int]) -> np.ndarray:
         frames = self.images[key]
@@ -66,7 +77,9 @@ def load_episodes(
     root: str | Path,
     hw: tuple[int, int],
     episodes: list[int] | None = None,
+    space: Space = EE,
 ) -> list[Episode]:
+    """The episodes' state and action in ``space``'s representation, with their frames."""
     root = Path(root)
     if not (root / EPISODES_PATH).exists():
         raise DatasetError(f"{root} is not a dataset: {EPISODES_PATH} is missing")
@@ -81,16 +94,18 @@ def load_episodes(
     if not cams:
         raise DatasetError(f"{root} has no camera features: ACT needs images")
     decoded = hw[0] * hw[1] * 3 <= KEEP_DECODED_BYTES
-    out = []
+    keys = (ACTION_KEY, STATE_KEY) + ((BASE_KEY, JOINTS_KEY) if space is JOINT else ())
+    out: list[Episode] = []
+    ee_pos: list[np.ndarray] = []  # measured, for the joint space's command lag
     for idx in wanted:
         table = pq.read_table(data_path(root, idx))
-        for key in (ACTION_KEY, STATE_KEY):
+        for key in keys:
             if key not in table.column_names:
                 raise DatasetError(f"{data_path(root, idx)} has no {key} column")
-        action = np.array(table.column(ACTION_KEY).to_pylist(), float)
-        state = np.array(table.column(STATE_KEY).to_pylist(), float)
-        if not (np.all(np.isfinite(action)) and np.all(np.isfinite(state))):
-            raise DatasetError(f"episode {idx}: non-finite action or state values")
+        columns = {k: np.array(table.column(k).to_pylist(), float) for k in keys}
+        if not all(np.all(np.isfinite(v)) for v in columns.values()):
+            raise DatasetError(f"episode {idx}: non-finite values in {', '.join(keys)}")
+        action, state = columns[ACTION_KEY], columns[STATE_KEY]
         images: dict[str, np.ndarray | list[bytes]] = {}
         for key in cams:
             if info["features"][key]["dtype"] == "image":
@@ -106,7 +121,16 @@ def load_episodes(
                 images[key] = (
                     np.stack(small) if decoded else [encode_camera(f, quality=95) for f in small]
                 )
-        out.append(Episode(idx, to_policy(state), to_policy(action), images))
+        if space is JOINT:  # converted below, once the lag is known over every episode
+            raw = np.concatenate([columns[BASE_KEY], columns[JOINTS_KEY], state[:, 7:8]], 1)
+            out.append(Episode(idx, space.to_policy(raw), action, images))
+            ee_pos.append(state[:, :3])
+        else:
+            out.append(Episode(idx, to_policy(state), to_policy(action), images))
+    if space is JOINT and out:
+        lag = command_lag_rows(ee_pos, [e.action[:, :3] for e in out])
+        for e in out:
+            e.action, e.lag_rows = joint_actions(e.state, e.action[:, 7], lag), lag
     return out
 
 

@@ -8,6 +8,11 @@ rate, median time to success, the task's own figure, and the wall time of each s
 Everything lands under ``--out`` (one folder per task: demos, run, eval), so a run can be
 read again, trained further (``flyinghand train --resume``) or evaluated with other options.
 
+``--space ee,joint`` trains and evaluates each space on the same demos (the paper's Table II):
+the EE-space figures keyed ``<task>_...`` as always, the joint-space ones ``<task>_joint_...``
+(folders ``run-joint``, ``eval-joint``), with the command lag its actions were read at
+(``spaces``).
+
 The GPU protocol is the same command with the paper's sizes:
 ``flyinghand bench learning --config paper --device cuda --demos 50 --trials 50``.
 """
@@ -35,8 +40,10 @@ def learn_task(
     device: str,
     batch: int | None,
     progress: bool,
+    spaces: tuple[str, ...] = ("ee",),
 ) -> dict[str, float | int | str]:
-    """One task through demos -> train -> eval; its figures, keyed ``<task>_...``."""
+    """One task through demos -> (train -> eval per space); its figures, keyed ``<task>_...``
+    (EE space) and ``<task>_joint_...``."""
     from flyinghand.groundstation.autopilot.config import named_config
     from flyinghand.groundstation.autopilot.evaluate import evaluate, summary
     from flyinghand.groundstation.autopilot.policy import BEST, ACTPolicy
@@ -52,32 +59,44 @@ def learn_task(
     if demo_run.kept == 0:
         raise ValueError(f"{task}: none of {demos} scripted demos succeeded: nothing to train on")
 
-    t0 = time.perf_counter()
-    cfg = named_config(config, **({"batch": batch} if batch else {}))
-    run = out / task / "run"
-    trained = train(dataset, run, cfg, steps, device=device, progress=progress)
-    fig[f"{task}_train_s"] = time.perf_counter() - t0
-    fig[f"{task}_train_steps"] = trained.steps
-    fig[f"{task}_best_val_l1"] = trained.best_loss
+    for space in spaces:
+        key, suffix = (task, "") if space == "ee" else (f"{task}_{space}", f"-{space}")
+        t0 = time.perf_counter()
+        overrides: dict[str, object] = {"space": space} | ({"batch": batch} if batch else {})
+        cfg = named_config(config, **overrides)
+        run = out / task / f"run{suffix}"
+        trained = train(dataset, run, cfg, steps, device=device, progress=progress)
+        fig[f"{key}_train_s"] = time.perf_counter() - t0
+        fig[f"{key}_train_steps"] = trained.steps
+        fig[f"{key}_best_val_l1"] = trained.best_loss
+        policy = ACTPolicy.load(run / BEST, device=device)
+        if space != "ee":
+            fig[f"{key}_command_lag_rows"] = policy.meta["command_lag_rows"]
 
-    t0 = time.perf_counter()
-    policy = ACTPolicy.load(run / BEST, device=device)
-    results = evaluate(
-        policy, task, trials, seed=eval_seed, out=out / task / "eval", videos=0, progress=progress
-    )
-    fig[f"{task}_eval_s"] = time.perf_counter() - t0
-    scored = summary(results, fig[f"{task}_eval_s"])  # what ``flyinghand eval`` prints
-    fig[f"{task}_success_rate"] = scored["success_rate"]
-    fig[f"{task}_crash_rate"] = scored["crashes"] / scored["trials"]
-    fig[f"{task}_time_to_success_s_median"] = scored.get("time_to_success_s_median", math.nan)
-    first = next(iter(results[0].metrics), None)  # the task's own figure (Task.metrics)
-    if first is not None:
-        fig[f"{task}_{first}_median"] = scored[f"{first}_median"]
+        t0 = time.perf_counter()
+        results = evaluate(
+            policy,
+            task,
+            trials,
+            seed=eval_seed,
+            out=out / task / f"eval{suffix}",
+            videos=0,
+            progress=progress,
+        )
+        fig[f"{key}_eval_s"] = time.perf_counter() - t0
+        scored = summary(results, fig[f"{key}_eval_s"])  # what ``flyinghand eval`` prints
+        fig[f"{key}_success_rate"] = scored["success_rate"]
+        fig[f"{key}_crash_rate"] = scored["crashes"] / scored["trials"]
+        fig[f"{key}_time_to_success_s_median"] = scored.get("time_to_success_s_median", math.nan)
+        first = next(iter(results[0].metrics), None)  # the task's own figure (Task.metrics)
+        if first is not None:
+            fig[f"{key}_{first}_median"] = scored[f"{first}_median"]
     return fig
 
 
 def run_bench_learning(args: argparse.Namespace) -> int:
     from flyinghand.groundstation.autopilot.config import named_config
+    from flyinghand.groundstation.autopilot.spaces import space
     from flyinghand.onboard.twin.tasks import TASKS
 
     tasks = list(TASKS) if args.tasks == "all" else args.tasks.split(",")
@@ -92,6 +111,11 @@ def run_bench_learning(args: argparse.Namespace) -> int:
         if value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
     named_config(args.config)  # an unknown config fails before any demo is flown
+    spaces = tuple(args.space.split(","))
+    for name in spaces:
+        space(name)  # ...and an unknown space
+    if len(set(spaces)) != len(spaces):
+        raise ValueError(f"--space: {args.space!r} names a space twice")
     if args.device == "cuda":
         import torch
 
@@ -106,6 +130,8 @@ def run_bench_learning(args: argparse.Namespace) -> int:
         "trials": args.trials,
         "eval_seeds": f"{args.eval_seed}..{args.eval_seed + args.trials - 1}",
     }
+    if spaces != ("ee",):
+        figures["spaces"] = ",".join(spaces)
     t0 = time.perf_counter()
     for task in tasks:
         figures |= learn_task(
@@ -119,6 +145,7 @@ def run_bench_learning(args: argparse.Namespace) -> int:
             device=args.device,
             batch=args.batch,
             progress=not args.no_progress,
+            spaces=spaces,
         )
     figures["wall_s"] = time.perf_counter() - t0
     report("learning", figures, args.json)

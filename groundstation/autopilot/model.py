@@ -16,7 +16,8 @@ import math
 import torch
 from flyinghand.groundstation.autopilot.backbone import make_backbone
 from flyinghand.groundstation.autopilot.config import ACTConfig
-from flyinghand.groundstation.autopilot.features import ACTION_GROUPS, POSE_DIM
+from flyinghand.groundstation.autopilot.features import ACTION_GROUPS
+from flyinghand.groundstation.autopilot.spaces import space
 from torch import nn
 
 
@@ -39,10 +40,9 @@ def sine_2d(h: int, w: int, dim: int) -> torch.Tensor:
 
 
 class ACT(nn.Module):
-    def __init__(
-        self, cfg: ACTConfig, cameras: int, state_dim: int = POSE_DIM, action_dim: int = POSE_DIM
-    ) -> None:
+    def __init__(self, cfg: ACTConfig, cameras: int) -> None:
         super().__init__()
+        state_dim = action_dim = space(cfg.space).dim  # one vector layout for both (spaces)
         self.cfg, self.cameras, self.action_dim = cfg, cameras, action_dim
         d = cfg.hidden
 
@@ -134,17 +134,21 @@ def act_loss(
     mu: torch.Tensor,
     logvar: torch.Tensor,
     kl_weight: float,
+    groups: dict[str, slice] = ACTION_GROUPS,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """L1 over the real (unpadded) steps of the chunk + kl_weight x KL(q(z|s,a) || N(0, I)).
-    The parts also hold the L1 of each ``ACTION_GROUPS`` part (normalised units)."""
-    l1, groups = l1_by_group(pred, target, is_pad)
+    The parts also hold the L1 of each of the space's ``groups`` (normalised units)."""
+    l1, by_group = l1_by_group(pred, target, is_pad, groups)
     kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(-1).mean()
     loss = l1 + kl_weight * kl
-    return loss, {"loss": loss.item(), "l1": l1.item(), "kl": kl.item(), **groups}
+    return loss, {"loss": loss.item(), "l1": l1.item(), "kl": kl.item(), **by_group}
 
 
 def l1_by_group(
-    pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    is_pad: torch.Tensor,
+    groups: dict[str, slice] = ACTION_GROUPS,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Mean L1 over the unpadded steps: over all columns (a tensor, to train on) and per
     action group."""
@@ -153,8 +157,8 @@ def l1_by_group(
     steps = valid.sum().clamp(min=1)
     l1 = err.sum() / (steps * pred.shape[-1])
     seen = err.detach()  # reported, not trained on
-    groups = {
+    by_group = {
         name: float(seen[..., cols].sum() / (steps * (cols.stop - cols.start)))
-        for name, cols in ACTION_GROUPS.items()
+        for name, cols in groups.items()
     }
-    return l1, groups
+    return l1, by_group

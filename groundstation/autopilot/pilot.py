@@ -11,19 +11,26 @@ exactly when the flown part runs out (``ChunkSchedule`` with no lead).
 from __future__ import annotations
 
 import numpy as np
-from flyinghand.groundstation.autopilot.features import from_policy
 from flyinghand.groundstation.autopilot.policy import ACTPolicy
 from flyinghand.groundstation.autopilot.schedule import Chunk, ChunkSchedule
 from flyinghand.shared.pilot import Observation, Pilot
 from flyinghand.shared.pose import EEPose
+from flyinghand.shared.vehicle import ArmParams, default_params
 
 
 class ACTPilot(Pilot):
     name = "act"
 
     def __init__(
-        self, policy: ACTPolicy, *, execute: int | None = None, ensemble: float | None = None
+        self,
+        policy: ACTPolicy,
+        *,
+        execute: int | None = None,
+        ensemble: float | None = None,
+        arm: ArmParams | None = None,
     ) -> None:
+        """``arm``: the kinematics a joint-space policy's configurations are flown through
+        (default: the vehicle's default parameters, which the twin's demos fly)."""
         k = policy.cfg.chunk
         if execute is not None and not 1 <= execute <= k:
             raise ValueError(f"execute must be 1..{k} (the chunk), got {execute}")
@@ -31,6 +38,7 @@ class ACTPilot(Pilot):
         self.schedule = ChunkSchedule(1 if ensemble is not None else execute)
         self._history: list[Chunk] = []
         self.queries = 0
+        self.arm = arm if arm is not None else default_params().arm
 
     def act(self, obs: Observation) -> EEPose:
         if any(n not in obs.images for n in self.policy.camera_names):
@@ -39,11 +47,11 @@ class ACTPilot(Pilot):
         if self.schedule.due(obs.t):
             self.schedule.fly(self._query(obs))
         raw = self.schedule.action(obs.t) if self.ensemble is None else self._ensembled(obs.t)
-        return EEPose.from_row(from_policy(raw))
+        return self.policy.space.target(raw, self.arm)
 
     def _query(self, obs: Observation) -> Chunk:
         self.queries += 1
-        raw = self.policy.predict_raw(dict(obs.images), obs.ee.row())
+        raw = self.policy.predict_raw(dict(obs.images), self.policy.space.raw_state(obs))
         chunk = Chunk(raw, obs.t, number=self.queries)
         if self.ensemble is not None:
             self._history.append(chunk)

@@ -1,7 +1,9 @@
 """A trained ACT policy: model + its normalisers + config, saved as one checkpoint file.
 
-``ACTPolicy.predict`` takes what flight provides — each camera's JPEG and the measured EE pose
-as [pos, quat, gripper] — and returns the next K targets as [pos, quat, gripper] rows at 50 Hz.
+``ACTPolicy.predict_raw`` takes what flight provides — each camera's JPEG and the raw state of
+the policy's space (``spaces``: the measured EE pose as [pos, quat, gripper], or the
+configuration) — and returns the next K actions at 50 Hz in the space's representation;
+``predict`` (EE-space policies, the live autopilot's) returns them as [pos, quat, gripper] rows.
 """
 
 from __future__ import annotations
@@ -12,9 +14,10 @@ import numpy as np
 import torch
 from flyinghand.groundstation.autopilot.config import ACTConfig
 from flyinghand.groundstation.autopilot.errors import PolicyError
-from flyinghand.groundstation.autopilot.features import decode_camera, from_policy, to_policy
+from flyinghand.groundstation.autopilot.features import decode_camera, from_policy
 from flyinghand.groundstation.autopilot.model import ACT
 from flyinghand.groundstation.autopilot.normalize import Normalizer, normalize_images
+from flyinghand.groundstation.autopilot.spaces import EE, Space, space
 from flyinghand.groundstation.autopilot.threads import use_threads
 
 BEST = "best.pt"
@@ -37,6 +40,7 @@ class ACTPolicy:
         """Camera feature keys (``observation.images.<name>``), in the model's order."""
         self.state_norm, self.action_norm = state_norm, action_norm
         self.meta = meta or {}
+        self.space: Space = space(self.cfg.space)
 
     @property
     def camera_names(self) -> list[str]:
@@ -83,27 +87,37 @@ class ACTPolicy:
 
     def predict(self, jpegs: dict[str, bytes], state8: np.ndarray) -> np.ndarray:
         """(K, 8) targets [pos, quat, gripper] from each camera's JPEG (keyed by camera name)
-        and the measured EE pose [pos, quat, gripper]."""
+        and the measured EE pose [pos, quat, gripper]: an EE-space policy's."""
+        if self.space is not EE:
+            raise PolicyError(
+                f"this policy acts in {self.space.name} space; the live autopilot flies "
+                "EE-space policies (joint space is the benchmark's baseline)"
+            )
         return from_policy(self.predict_raw(jpegs, state8))
 
     @torch.no_grad()
-    def predict_raw(self, jpegs: dict[str, bytes], state8: np.ndarray) -> np.ndarray:
-        """(K, 10) targets in the policy's representation (``features``)."""
+    def predict_raw(self, jpegs: dict[str, bytes], state: np.ndarray) -> np.ndarray:
+        """(K, dim) actions in the policy's representation (``spaces``) from the space's raw
+        state (``Space.raw_state``)."""
         missing = [n for n in self.camera_names if n not in jpegs]
         if missing:
             raise PolicyError(f"no image from camera(s) {missing} for the policy")
-        state8 = np.asarray(state8, float)
-        if state8.shape != (8,) or not np.all(np.isfinite(state8)):
-            raise PolicyError(f"the EE state must be 8 finite numbers, got {state8!r}")
-        img, st = self.inputs(jpegs, state8)
+        state = np.asarray(state, float)
+        n = self.space.raw_dim
+        if state.shape != (n,) or not np.all(np.isfinite(state)):
+            raise PolicyError(
+                f"the {self.space.name}-space state must be {n} finite numbers, got {state!r}"
+            )
+        img, st = self.inputs(jpegs, state)
         out, _, _ = self.model(img, st)
         return self.action_norm.unnormalize(out[0].double().cpu().numpy())
 
-    def inputs(self, jpegs: dict[str, bytes], state8: np.ndarray) -> tuple[torch.Tensor, ...]:
-        """What the network sees in flight: (1, C, 3, H, W) normalised images and (1, 10)
+    def inputs(self, jpegs: dict[str, bytes], state: np.ndarray) -> tuple[torch.Tensor, ...]:
+        """What the network sees in flight: (1, C, 3, H, W) normalised images and (1, dim)
         normalised state, on the model's device (training builds the same: tested)."""
         images = np.stack([decode_camera(jpegs[n], self.cfg.image_hw) for n in self.camera_names])
         device = next(self.model.parameters()).device
         img = normalize_images(torch.from_numpy(images).permute(0, 3, 1, 2)[None].to(device))
-        st = torch.as_tensor(self.state_norm.normalize(to_policy(state8)), dtype=torch.float32)
+        policy_state = self.state_norm.normalize(self.space.to_policy(state))
+        st = torch.as_tensor(policy_state, dtype=torch.float32)
         return img, st[None].to(device)

@@ -20,39 +20,38 @@ import numpy as np
 import torch
 from flyinghand.groundstation.autopilot.config import ACTConfig, named_config
 from flyinghand.groundstation.autopilot.data import ChunkDataset, load_episodes, split_episodes
-from flyinghand.groundstation.autopilot.features import ACTION_GROUPS, COLUMNS
 from flyinghand.groundstation.autopilot.model import ACT, act_loss, l1_by_group
 from flyinghand.groundstation.autopilot.normalize import Normalizer, normalize_images
 from flyinghand.groundstation.autopilot.policy import BEST, LAST, ACTPolicy, PolicyError
+from flyinghand.groundstation.autopilot.spaces import EE, Space, space
 from flyinghand.groundstation.autopilot.threads import use_threads
 from flyinghand.groundstation.dataset.layout import DatasetError
 
 VAL_SAMPLES = 256
 """Validation rows (fixed, evenly spread over the validation episodes)."""
-GROUPS = tuple(ACTION_GROUPS)
 CONSTANT_PTP = 1e-6
 """An action column that varies less than this over the training episodes is constant there:
 the policy outputs its one value and learns nothing about it."""
 
 
-def constant_columns(actions: np.ndarray) -> list[str]:
-    """The policy-vector columns (``COLUMNS``) that never change in ``actions`` (N, 10)."""
+def constant_columns(actions: np.ndarray, sp: Space = EE) -> list[str]:
+    """The policy-vector columns (``sp.columns``) that never change in ``actions`` (N, dim)."""
     return [
-        c for c, ptp in zip(COLUMNS, np.ptp(actions, axis=0), strict=True) if ptp < CONSTANT_PTP
+        c for c, ptp in zip(sp.columns, np.ptp(actions, axis=0), strict=True) if ptp < CONSTANT_PTP
     ]
 
 
-def constant_groups(columns: list[str]) -> set[str]:
+def constant_groups(columns: list[str], sp: Space = EE) -> set[str]:
     """The action groups all of whose columns are in ``columns`` (constant ones)."""
-    return {g for g, cols in ACTION_GROUPS.items() if set(COLUMNS[cols]) <= set(columns)}
+    return {g for g, cols in sp.groups.items() if set(sp.columns[cols]) <= set(columns)}
 
 
-def constant_summary(columns: list[str]) -> list[str]:
+def constant_summary(columns: list[str], sp: Space = EE) -> list[str]:
     """One line per action group with constant columns: whole groups by name."""
-    whole = constant_groups(columns)
+    whole = constant_groups(columns, sp)
     lines = []
-    for group, cols in ACTION_GROUPS.items():
-        same = [c for c in COLUMNS[cols] if c in columns]
+    for group, cols in sp.groups.items():
+        same = [c for c in sp.columns[cols] if c in columns]
         if group in whole:
             lines.append(f"{group} constant in this dataset: not learned")
         elif same:
@@ -141,7 +140,8 @@ class Trainer:
         self.rng = np.random.default_rng(seed)
         self.step = 0
         self.history: dict[str, list] = {"step": [], "train": [], "val_step": [], "val": []}
-        for g in GROUPS:  # L1 per action group (normalised units), training and validation
+        self.groups = space(cfg.space).groups
+        for g in self.groups:  # L1 per action group (normalised units), training and validation
             self.history[f"train_{g}"], self.history[f"val_{g}"] = [], []
 
     def _prepare(self, b: dict[str, torch.Tensor], augment: bool) -> tuple:
@@ -164,7 +164,7 @@ class Trainer:
             batch = _batch(self.train_ds, idx, self.device)
         images, state, actions, is_pad = self._prepare(batch, True)
         pred, mu, logvar = self.model(images, state, actions, is_pad)
-        loss, parts = act_loss(pred, actions, is_pad, mu, logvar, self.cfg.kl_weight)
+        loss, parts = act_loss(pred, actions, is_pad, mu, logvar, self.cfg.kl_weight, self.groups)
         if not math.isfinite(parts["loss"]):
             raise FloatingPointError(f"training loss is {parts['loss']} at step {self.step}")
         self.opt.zero_grad(set_to_none=True)
@@ -174,7 +174,7 @@ class Trainer:
         self.step += 1
         self.history["step"].append(self.step)
         self.history["train"].append(parts["loss"])
-        for g in GROUPS:
+        for g in self.groups:
             self.history[f"train_{g}"].append(parts[g])
         return parts
 
@@ -186,14 +186,14 @@ class Trainer:
         self.model.eval()
         n = len(self.val_ds)
         rows = np.unique(np.linspace(0, n - 1, min(VAL_SAMPLES, n)).astype(int))
-        sums = dict.fromkeys(("l1", *GROUPS), 0.0)
+        sums = dict.fromkeys(("l1", *self.groups), 0.0)
         weight = 0.0
         for start in range(0, len(rows), 32):
             images, state, actions, is_pad = self._prepare(
                 _batch(self.val_ds, rows[start : start + 32], self.device), False
             )
             pred, _, _ = self.model(images, state)
-            l1, groups = l1_by_group(pred, actions, is_pad)
+            l1, groups = l1_by_group(pred, actions, is_pad, self.groups)
             steps = float((~is_pad).sum())
             for k, v in {"l1": float(l1), **groups}.items():
                 sums[k] += v * steps
@@ -245,7 +245,8 @@ def plot_losses(history: dict, path: Path) -> None:
         ax.plot(history["step"][w - 1 :], smooth(train), label=f"train loss (L1 + KL, mean of {w})")
     if history["val"]:
         ax.plot(history["val_step"], history["val"], "o-", label="validation L1 (z = 0)")
-    for i, g in enumerate(GROUPS):
+    groups = [k[len("train_") :] for k in history if k.startswith("train_")]
+    for i, g in enumerate(groups):
         colour = f"C{i}"
         if len(history.get(f"train_{g}", [])) >= w:
             by_group.plot(
@@ -298,7 +299,8 @@ def train(
             f"{out} already holds a training run: pass --resume to continue "
             "it, or choose another --out"
         )
-    episodes = load_episodes(dataset, cfg.image_hw)
+    sp = space(cfg.space)
+    episodes = load_episodes(dataset, cfg.image_hw, space=sp)
     if not episodes:
         raise DatasetError(f"{dataset} holds no episodes")
     train_idx, val_idx = split_episodes([e.index for e in episodes], val_fraction, seed)
@@ -307,8 +309,8 @@ def train(
     state_norm = Normalizer.fit(np.concatenate([e.state for e in train_eps]), cfg.std_floor)
     actions = np.concatenate([e.action for e in train_eps])
     action_norm = Normalizer.fit(actions, cfg.std_floor)
-    constant = constant_columns(actions)
-    learned = [g for g in GROUPS if g not in constant_groups(constant)]  # in the progress bar
+    constant = constant_columns(actions, sp)
+    learned = [g for g in sp.groups if g not in constant_groups(constant, sp)]  # progress bar
     train_ds = ChunkDataset(train_eps, cfg.chunk, cfg.image_hw)
     val_ds = (
         ChunkDataset([by_index[i] for i in val_idx], cfg.chunk, cfg.image_hw) if val_idx else None
@@ -320,6 +322,8 @@ def train(
         "val_episodes": val_idx,
         "seed": seed,
         "constant_action_columns": constant,
+        "space": sp.name,
+        "command_lag_rows": episodes[0].lag_rows,
     }
     best_loss, best_step = math.inf, 0
     if resume and last.exists():
@@ -360,7 +364,7 @@ def train(
             parts = trainer.train_step()
             recent = [*recent, parts][-50:]
             bar.update(1)
-            mean = {k: float(np.mean([p[k] for p in recent])) for k in ("loss", *GROUPS)}
+            mean = {k: float(np.mean([p[k] for p in recent])) for k in ("loss", *sp.groups)}
             bar.set_postfix(
                 loss=f"{mean['loss']:.4f}",
                 **{g[:3]: f"{mean[g]:.4f}" for g in learned},
@@ -372,7 +376,7 @@ def train(
                     score = val["l1"]
                     trainer.history["val_step"].append(trainer.step)
                     trainer.history["val"].append(score)
-                    for g in GROUPS:
+                    for g in sp.groups:
                         trainer.history[f"val_{g}"].append(val[g])
                 else:
                     score = mean["loss"]
@@ -394,12 +398,15 @@ def train(
         rate,
         trainer.history,
         constant,
-        {g: float(np.mean([p[g] for p in recent])) for g in GROUPS} if recent else {},
+        {g: float(np.mean([p[g] for p in recent])) for g in sp.groups} if recent else {},
     )
 
 
 def run_train(args: argparse.Namespace) -> int:
-    cfg = named_config(args.config, **({"batch": args.batch} if args.batch else {}))
+    overrides: dict[str, object] = {"space": args.space}
+    if args.batch:
+        overrides["batch"] = args.batch
+    cfg = named_config(args.config, **overrides)
     res = train(
         args.dataset,
         args.out,
@@ -423,7 +430,7 @@ def run_train(args: argparse.Namespace) -> int:
     if res.group_l1:
         groups = ", ".join(f"{g} {v:.4f}" for g, v in res.group_l1.items())
         print(f"training L1 per action group (normalised, last 50 steps): {groups}")
-    for line in constant_summary(res.constant):
+    for line in constant_summary(res.constant, space(cfg.space)):
         print(line)
     print(f"policy: {Path(args.out) / BEST}   curves: {Path(args.out) / 'loss.png'}")
     return 0
