@@ -110,7 +110,10 @@ code=$(python3 -c "import urllib.request as u; print(u.urlopen('http://127.0.0.1
 [ "$code" = 200 ] || { say "the UI answered HTTP $code"; exit 1; }
 say "stack up: onboard healthy (state over Zenoh), UI HTTP 200 on 127.0.0.1:8080"
 
-if ! "${COMPOSE[@]}" logs onboard | grep -q "control loop at SCHED_FIFO"; then
+# The log read whole first: `logs | grep -q` under pipefail fails when grep's early exit
+# breaks the pipe (SIGPIPE) before logs has written everything.
+onboard_log=$("${COMPOSE[@]}" logs --no-color onboard)
+if ! grep -q "control loop at SCHED_FIFO" <<<"$onboard_log"; then
   say "the onboard loop did not get SCHED_FIFO (a dockerd not started here needs ${rt_dockerd[*]:-no flag}); onboard's log:"
   "${COMPOSE[@]}" logs --tail 20 onboard
   exit 1
