@@ -185,6 +185,10 @@ def test_train_command_resumes_and_refuses_to_overwrite(demo_dataset, tmp_path, 
     assert all(len(history[f"train_{g}"]) == 15 for g in ("position", "rotation", "gripper"))
     stored = json.loads((run / "train.json").read_text())
     assert "gripper" in stored["constant_action_columns"]
+    assert main([*args, "--steps", "20", "--resume", "--space", "joint"]) == 2
+    assert "other settings (space): resume it with the same --config and --space" in (
+        capsys.readouterr().err
+    )
     assert (
         main(
             [

@@ -329,9 +329,10 @@ def train(
     if resume and last.exists():
         ck = torch.load(last, map_location=device, weights_only=False)
         if ck["config"] != cfg.to_dict():
+            differ = sorted(k for k, v in cfg.to_dict().items() if ck["config"].get(k) != v)
             raise PolicyError(
-                f"{last} was trained with config {ck['config']['name']!r} "
-                "and other settings: resume it with the same --config"
+                f"{last} was trained with config {ck['config']['name']!r} and other settings "
+                f"({', '.join(differ)}): resume it with the same --config and --space"
             )
         trainer.restore(ck)
         best_loss, best_step = ck.get("best_loss", math.inf), ck.get("best_step", 0)
