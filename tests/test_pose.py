@@ -11,6 +11,7 @@ from flyinghand.groundstation.autopilot.features import POSE_DIM, from_policy, t
 from flyinghand.groundstation.autopilot.handover import HandoverConfig, RateLimiter
 from flyinghand.groundstation.autopilot.pilot import ACTPilot
 from flyinghand.groundstation.autopilot.schedule import ACTION_HZ, Chunk, ChunkSchedule
+from flyinghand.groundstation.autopilot.spaces import EE
 from flyinghand.onboard.controller import Reference
 from flyinghand.onboard.reference import Goal, ReferenceShaper
 from flyinghand.shared.pilot import Observation
@@ -72,6 +73,7 @@ class RampPolicy:
     def __init__(self) -> None:
         self.camera_names = ["ee"]
         self.cfg = SimpleNamespace(chunk=5)  # what ACTPilot reads of ACTPolicy.cfg
+        self.space = EE  # ...and the space its rows are in
         self.calls: list[np.ndarray] = []
 
     def predict_raw(self, jpegs: dict[str, bytes], state8: np.ndarray) -> np.ndarray:

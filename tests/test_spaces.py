@@ -99,6 +99,10 @@ def test_a_joint_space_policy_trains_and_flies_through_the_ee_seam(demo_dataset,
         policy, OVERFIT_TASK, 1, seed=OVERFIT_SEEDS[0], out=tmp_path / "e", videos=0, progress=False
     )
     assert results[0].duration_s > 1.0 and len(results[0].final_ee_pos) == 3
+    from flyinghand.webui.autopilotpanel import load_policy
+
+    with pytest.raises(PolicyError, match="acts in joint space; the autopilot flies EE-space"):
+        load_policy(str(run))  # the station's Load button
     _, jpegs = recorded_rows(demo_dataset)
     with pytest.raises(PolicyError, match="acts in joint space; the live autopilot flies EE"):
         policy.predict({k.rsplit(".", 1)[-1]: j[0] for k, j in jpegs.items()}, np.zeros(8))

@@ -50,7 +50,13 @@ def load_policy(path: str):
     from flyinghand.groundstation.autopilot.threads import use_threads
 
     use_threads()
-    return ACTPolicy.load(path)
+    policy = ACTPolicy.load(path)
+    if policy.space.name != "ee":  # before Engage, not at the first inference
+        raise PolicyError(
+            f"{path} acts in {policy.space.name} space; the autopilot flies EE-space policies "
+            "(joint space is the benchmark's baseline: flyinghand eval flies it)"
+        )
+    return policy
 
 
 class AutopilotPanel:
