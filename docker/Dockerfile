@@ -43,8 +43,12 @@ RUN py=$(command -v python) \
  && cp "$(readlink -f "$py")" "$(dirname "$py")/python-rt" \
  && setcap cap_sys_nice+ep "$(dirname "$py")/python-rt"
 USER flyer
-# The MPC's C code is generated and compiled once per model (cached in the user's home).
-RUN python -c "from flyinghand.onboard.controllers import make_controller as m; from flyinghand.shared.vehicle import load_vehicle_params as p; m('mpc', p())"
+# The MPC's C code is generated and compiled once per model (cached in the user's home), linked
+# against the AVX2 BLASFEO where the CPU has it (fetched into that cache): with casadi's generic
+# one the solve took 5.3 ms, not 2.7, a tick 7.7 of the 10 ms period, so a short stall's
+# catch-up ran on for tens of ticks (the flight check saw the loop at 86-95 Hz).
+RUN python -m flyinghand.onboard.mpc.build --fetch \
+ && python -c "from flyinghand.onboard.controllers import make_controller as m; from flyinghand.shared.vehicle import load_vehicle_params as p; m('mpc', p())"
 EXPOSE 7447
 HEALTHCHECK --interval=5s --timeout=6s --start-period=60s --retries=6 \
   CMD ["python", "-m", "flyinghand.onboard.health", "--connect", "tcp/127.0.0.1:7447"]
@@ -70,7 +74,9 @@ COPY webui webui
 RUN pip install --no-deps . && rm -rf build *.egg-info \
  && mkdir /data && chown flyer /data  # a volume mounted here starts as the user's
 USER flyer
-RUN python -c "from flyinghand.onboard.controllers import make_controller as m; from flyinghand.shared.vehicle import load_vehicle_params as p; m('mpc', p())"
+# The twin's MPC (demos, eval in lockstep), built as in the onboard image.
+RUN python -m flyinghand.onboard.mpc.build --fetch \
+ && python -c "from flyinghand.onboard.controllers import make_controller as m; from flyinghand.shared.vehicle import load_vehicle_params as p; m('mpc', p())"
 EXPOSE 8080 8081
 HEALTHCHECK --interval=5s --timeout=4s --start-period=30s --retries=6 \
   CMD ["python", "-c", "import urllib.request as u; u.urlopen('http://127.0.0.1:8080/', timeout=3)"]

@@ -92,6 +92,15 @@ for target in onboard ground; do
 done
 build_s=$((SECONDS - t_build))
 docker images --format '{{.Repository}} {{.Size}}' | grep '^flyinghand/' | sed 's/^/docker\/ci.sh: image /'
+# The loop's timing rests on the MPC's QP: casadi's generic BLASFEO doubles the solve, and
+# then the loop drops ticks beside the renderers. Where this CPU has AVX2+FMA, the image must
+# have linked the fast build.
+mpc_blas=$(docker run --rm --network none --entrypoint python flyinghand/onboard -m flyinghand.onboard.mpc.build)
+say "onboard image's MPC: $mpc_blas"
+if grep -qw avx2 /proc/cpuinfo && grep -qw fma /proc/cpuinfo && [[ "$mpc_blas" != *"AVX2 BLASFEO"* ]]; then
+  say "this CPU has AVX2+FMA, but the onboard image's MPC links $mpc_blas"
+  exit 1
+fi
 
 "${COMPOSE[@]}" up -d onboard ground >/dev/null
 healthy=""

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 from flyinghand.groundstation.link import VehicleLink
-from flyinghand.shared.messages import Mode
+from flyinghand.shared.messages import Mode, Telemetry, VehicleState
 from flyinghand.shared.transport import TransportConfig, TransportConfigError
 from flyinghand.shared.waiting import wait_until
 
@@ -69,6 +69,7 @@ def fly_check(link: VehicleLink, *, track_s: float = 10.0) -> dict[str, float | 
     figures["takeoff_to_tracking_s"] = time.monotonic() - t0
     center = np.array(link.state.latest.ee_target_pos)
     n0, start = link.state.count, time.monotonic()
+    s0, tel0 = link.state.latest, link.telemetry.latest
     errors = []
     while (t := time.monotonic() - start) < track_s:  # bounded by track_s
         a = CIRCLE_RAD_S * t
@@ -79,7 +80,9 @@ def fly_check(link: VehicleLink, *, track_s: float = 10.0) -> dict[str, float | 
             raise CheckFailed(f"tracking the circle: {_seen(link)}")
         errors.append(float(np.linalg.norm(np.array(s.ee_pos) - np.array(s.ee_target_pos))))
         time.sleep(PERIOD_S)
-    figures["state_rate_hz"] = (link.state.count - n0) / track_s
+    received = link.state.count - n0
+    figures["state_rate_hz"] = received / track_s
+    figures.update(_where_states_went(s0, link.state.latest, tel0, link.telemetry.latest, received))
     figures["ee_error_cm_rms"] = 100 * float(np.sqrt(np.mean(np.square(errors))))
     figures["camera_frames"] = float(sum(s.count for s in link.cameras.values()))
     link.send_mode("land")
@@ -87,6 +90,40 @@ def fly_check(link: VehicleLink, *, track_s: float = 10.0) -> dict[str, float | 
     _wait(link, lambda: link.state.latest.mode is Mode.DISARMED, 30, "touchdown after 'land'")
     figures["land_s"] = time.monotonic() - t0
     return figures
+
+
+def _where_states_went(
+    s0: VehicleState,
+    s1: VehicleState,
+    tel0: Telemetry | None,
+    tel1: Telemetry | None,
+    received: int,
+) -> dict[str, float]:
+    """Splits a low received state rate into its causes: the loop ticking slower (state seq
+    advances once a tick, its stamp on the onboard clock) or states lost between the loop and
+    this process (superseded in the outbox before sending, or dropped on the link)."""
+    ticks = s1.seq - s0.seq
+    span = s1.stamp - s0.stamp
+    out = {
+        "onboard_tick_hz": ticks / span if span > 0 else 0.0,
+        "state_delivered_pct": 100.0 * received / ticks if ticks > 0 else 0.0,
+    }
+    if tel0 is not None and tel1 is not None:
+        out["late_ticks"] = float(tel1.late_ticks - tel0.late_ticks)
+        out["overruns"] = float(tel1.overruns - tel0.overruns)
+        out["states_superseded"] = float(tel1.messages_superseded - tel0.messages_superseded)
+    return out
+
+
+def _rate_problem(figures: dict[str, float | str], min_rate_hz: float) -> str:
+    rate = figures["state_rate_hz"]
+    why = (
+        f"onboard ticked at {figures['onboard_tick_hz']:.0f} Hz"
+        f" ({figures.get('late_ticks', -1):.0f} ticks late, {figures.get('overruns', -1):.0f}"
+        f" skipped), {figures['state_delivered_pct']:.0f} % of its states arrived"
+        f" ({figures.get('states_superseded', -1):.0f} outbox messages superseded)"
+    )
+    return f"state at {rate:.0f} Hz < {min_rate_hz:.0f}: {why}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps(figures, indent=1))
     problems = []
     if figures["state_rate_hz"] < args.min_rate_hz:
-        problems.append(f"state at {figures['state_rate_hz']:.0f} Hz < {args.min_rate_hz:.0f}")
+        problems.append(_rate_problem(figures, args.min_rate_hz))
     if figures["ee_error_cm_rms"] > args.max_error_cm:
         problems.append(f"EE error {figures['ee_error_cm_rms']:.1f} cm > {args.max_error_cm}")
     if problems:
