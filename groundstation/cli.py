@@ -218,6 +218,11 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--threads", type=int, default=None, help="torch CPU threads (default: half the cores)"
     )
+    ev.add_argument(
+        "--no-contact-guard",
+        action="store_true",
+        help="fly without onboard's contact guard (to compare: onboard/contact.py)",
+    )
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.add_argument("--json", metavar="PATH", help="write the summary as JSON")
 

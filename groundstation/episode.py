@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from flyinghand.onboard.backend import CameraImage
+from flyinghand.onboard.contact import ContactConfig
 from flyinghand.onboard.controllers import ControllerName
 from flyinghand.onboard.lockstep import Lockstep
 from flyinghand.onboard.service import TickRecord, state_message
@@ -65,6 +66,7 @@ def episode_stack(
     cameras: bool = False,
     disturbances: DisturbanceConfig | None = None,
     camera_rate_hz: float | None = None,
+    contact: ContactConfig = ContactConfig(),
 ) -> StackConfig:
     """The stack an episode flies: ``flyinghand sim``'s for the same controller, in lockstep,
     hovering in the task's scene."""
@@ -78,6 +80,7 @@ def episode_stack(
         cameras=cameras,
         camera_rate_hz=camera_rate_hz,
         disturbances=DisturbanceConfig() if disturbances is None else disturbances,
+        contact=contact,
     )
 
 
@@ -92,6 +95,7 @@ def run_episode(
     disturbances: DisturbanceConfig | None = None,
     on_frame: FrameSink | None = None,
     camera_rate_hz: float | None = None,
+    contact: ContactConfig = ContactConfig(),
 ) -> EpisodeResult:
     """Fly ``pilot`` on ``task`` (drawn already) until it ends; see the module docstring."""
     cfg = episode_stack(
@@ -101,6 +105,7 @@ def run_episode(
         cameras=cameras,
         disturbances=disturbances,
         camera_rate_hz=camera_rate_hz,
+        contact=contact,
     )
     run = Lockstep(build_stack(cfg, params=params), source=pilot.name)
     twin = run.service.backend

@@ -87,6 +87,9 @@ class L1Adaptation:
         self.J_inv = np.linalg.inv(self.J)
         self.beta = np.array(params.arm.servo_time_constant)
         self.s = L1State()
+        self.pushback_cap: tuple[Array, float] | None = None
+        """(tool axis, N): the largest force the estimate may hold pointing back along the
+        axis, while a contact is latched (``onboard/contact.py``); None: no cap."""
 
     def reset(self, est: StateEstimate) -> None:
         self.s = L1State(
@@ -102,6 +105,11 @@ class L1Adaptation:
             s.force_W = np.clip(
                 _lpf(s.force_W, sig_f, c.force_cutoff, dt), -c.max_force, c.max_force
             )
+            if self.pushback_cap is not None:
+                axis, most = self.pushback_cap
+                push = -float(s.force_W @ axis)
+                if push > most:
+                    s.force_W = s.force_W + (push - most) * axis
             s.torque_stage1 = _lpf(s.torque_stage1, sig_t, c.torque_cutoffs[0], dt)
             s.torque_B = np.clip(
                 _lpf(s.torque_B, s.torque_stage1, c.torque_cutoffs[1], dt),

@@ -31,9 +31,11 @@ from flyinghand.onboard.backend import (
     disarmed_actuation,
 )
 from flyinghand.onboard.clock import Clock
+from flyinghand.onboard.contact import ContactConfig, ContactGuard
 from flyinghand.onboard.controller import Controller, ControlOutput, Reference
 from flyinghand.onboard.estimator import StateEstimate, estimate_state
 from flyinghand.onboard.inbox import MODE_CAPACITY, TARGET_CAPACITY, Inbox, RejectionLimiter
+from flyinghand.onboard.l1 import L1Adaptation
 from flyinghand.onboard.outbox import Outbox
 from flyinghand.onboard.reference import Goal, ReferenceShaper, joint_step
 from flyinghand.onboard.safety import (
@@ -167,13 +169,15 @@ class OnboardService:
         base_controller: Controller | None = None,
         publisher_priority: int = 0,
         controller_name: str = "",
+        contact: ContactConfig = ContactConfig(),
     ) -> None:
         """``controller`` tracks EE targets (TRACKING, HOLD). ``base_controller``, if given,
         flies the base-centric phases (take-off and HOVER, LAND): an EE-centric cost leaves
         the base height free, and a 10-DoF vehicle can hold the EE goal from many heights.
         ``publisher_priority``: SCHED_FIFO priority of the outbox's publisher threads (0: normal;
         give it just below the loop's when the loop runs real-time). ``controller_name``: the
-        stack's registry name, published in the vehicle info (``stack.build_stack`` gives it)."""
+        stack's registry name, published in the vehicle info (``stack.build_stack`` gives it).
+        ``contact``: the contact guard's settings (``contact.py``)."""
         if initial_mode not in (Mode.DISARMED, Mode.HOVER):
             raise ValueError(f"initial mode must be DISARMED or HOVER, got {initial_mode}")
         self.params = params
@@ -204,6 +208,7 @@ class OnboardService:
         self.shaper = ReferenceShaper(
             max_speed=safety.max_ref_speed, max_ang_speed=safety.max_ref_ang_speed
         )
+        self.contact = ContactGuard(contact)
         self.inbox = Inbox(
             {
                 keys.ee_target: TARGET_CAPACITY,
@@ -359,7 +364,7 @@ class OnboardService:
             # Arming (a flight controller's handshake): the reference waits with the vehicle, so
             # the take-off starts from where it is once the rotors turn.
             self.shaper.reset(Reference(est.ee_pos.copy(), est.ee_R.copy(), est.theta.copy()))
-        ref = self.shaper.step(goal, dt)
+        ref = self._guard_contact(now, est, goal, self.shaper.step(goal, dt))
         output: ControlOutput | None = None
         saturated = False
         if self.mode in FLYING:
@@ -391,6 +396,29 @@ class OnboardService:
         for cb in self.on_tick:
             cb(rec)
         return rec
+
+    def _guard_contact(
+        self, now: float, est: StateEstimate, goal: Goal, ref: Reference
+    ) -> Reference:
+        """The tracked reference under the contact guard (``contact.py``): it reads the L1
+        force estimate, so it acts only where one runs, and only while a pilot tracks."""
+        l1 = getattr(self._active, "l1", None)
+        if self.mode is not Mode.TRACKING or not isinstance(l1, L1Adaptation):
+            self.contact.reset()
+            if isinstance(l1, L1Adaptation):
+                l1.pushback_cap = None
+            return ref
+        before = self.contact.contact
+        k = self.contact.update(
+            now, self.clock.period, est.ee_pos, est.ee_R, ref.ee_pos, goal.ee.pos, l1.s.force_W
+        )
+        if k is not None and before is None:
+            log.info("contact: tool blocked at %s, holding", np.round(k.point, 3).tolist())
+        self.contact.apply_cap(l1)
+        limited = self.contact.limit(ref)
+        if limited is not ref:
+            self.shaper.current = limited  # the shaper goes on from where the guard held it
+        return limited
 
     # --- commands --------------------------------------------------------------------------
     def _drain_inbox(self, now: float, est: StateEstimate, statuses: list[msg.Status]) -> None:
@@ -849,6 +877,8 @@ class OnboardService:
             rejections_suppressed=self.limiter.suppressed,
             statuses_dropped=self.outbox.dropped,
             messages_superseded=self.outbox.superseded,
+            contact_held=self.contact.contact is not None,
+            contact_latches=self.contact.latches,
             battery_v=_finite_or(est.battery_v),
             battery_charge=_finite_or(est.battery_charge),
         )

@@ -15,6 +15,7 @@ from typing import Literal
 
 import zenoh
 from flyinghand.onboard.clock import ClockMode, make_clock
+from flyinghand.onboard.contact import ContactConfig
 from flyinghand.onboard.controller import Controller
 from flyinghand.onboard.controllers import (
     CONTROLLERS,
@@ -72,6 +73,8 @@ class StackConfig:
     """The L1 loops' gains (None: the paper's)."""
     mpc: MPCConfig | None = field(default=None, hash=False)
     """The MPC's weights, horizon and solver options (None: the paper's)."""
+    contact: ContactConfig = ContactConfig()
+    """The contact guard (``onboard/contact.py``); ``ContactConfig(enabled=False)``: none."""
     hardware_config: Path | None = None
     """``hw.toml`` of the hardware backend (required with ``backend="hardware"``)."""
 
@@ -152,6 +155,7 @@ def build_stack(
         initial_mode=cfg.initial_mode,
         publisher_priority=cfg.publisher_priority,
         controller_name=cfg.controller,
+        contact=cfg.contact,
     )
 
 

@@ -196,6 +196,11 @@ class Telemetry(_Message, frozen=True, kw_only=True):
     messages_superseded: int = 0
     """State, telemetry and camera messages replaced by a newer one before the publisher sent
     them (newest wins)."""
+    contact_held: bool = False
+    """The contact guard holds the tool at a surface it was blocked by (``onboard/contact.py``):
+    no advance into it, a bounded push."""
+    contact_latches: int = 0
+    """Contacts the guard latched since start."""
     battery_v: float = -1.0
     """Flight battery terminal voltage (V); -1: not measured."""
     battery_charge: float = -1.0

@@ -1031,6 +1031,8 @@ class GroundStation:
             tracking = state.mode in (Mode.TRACKING, Mode.HOLD)
             parts.append(f"EE error {100 * tel.ee_error_m:.1f} cm" if tracking else "EE error –")
             parts.append(f"{tel.controller} solve {tel.solve_ms:.1f} ms" if flying else "solve –")
+            if tel.contact_held:
+                parts.append("**tool blocked: held at the contact**")
             health = link_health(tel)
             if health is not None:
                 parts.append(health)

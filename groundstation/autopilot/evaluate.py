@@ -24,6 +24,7 @@ from flyinghand.groundstation.autopilot.policy import ACTPolicy
 from flyinghand.groundstation.dataset.video import VideoEncoder
 from flyinghand.groundstation.episode import EpisodeResult, run_episode
 from flyinghand.groundstation.recorder import FPS
+from flyinghand.onboard.contact import ContactConfig
 from flyinghand.onboard.twin.tasks import make_task
 from flyinghand.shared.benchreport import report
 from flyinghand.shared.vehicle import load_vehicle_params
@@ -48,6 +49,7 @@ def evaluate(
     execute: int | None = None,
     ensemble: float | None = None,
     progress: bool = True,
+    contact: ContactConfig = ContactConfig(),
 ) -> list[EpisodeResult]:
     from tqdm import tqdm
 
@@ -82,6 +84,7 @@ def evaluate(
                 seed=s,
                 cameras=True,
                 on_frame=on_frame,
+                contact=contact,
             )
         finally:
             if enc is not None:
@@ -129,8 +132,10 @@ def run_eval(args: argparse.Namespace) -> int:
         execute=args.execute,
         ensemble=args.ensemble,
         progress=not args.no_progress,
+        contact=ContactConfig(enabled=not args.no_contact_guard),
     )
     figures = summary(results, time.perf_counter() - t0)
+    figures["contact_guard"] = "off" if args.no_contact_guard else "on"
     (out / "summary.json").write_text(json.dumps(figures, indent=2))
     for r in results:
         task = ", ".join(f"{k} {v:.3f}" for k, v in r.metrics.items())
