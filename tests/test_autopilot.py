@@ -233,6 +233,11 @@ def test_bench_policy_prints_a_table_and_writes_json(tmp_path, capsys):
     figures = json.loads(path.read_text())
     assert 0 < figures["tiny_inference_ms_p50"] <= figures["tiny_inference_ms_p99"]
     assert figures["tiny_train_steps_per_s"] > 0
+    # Counted FLOPs: a training step (3x a forward at batch 16, CVAE encoder included) does at
+    # least 3 x 16 inference queries' work, and not vastly more.
+    query, step = figures["tiny_inference_gflop"] * 1e9, figures["tiny_train_step_tflop"] * 1e12
+    assert query > 0
+    assert 3 * 16 * query <= step < 3 * 16 * query * 1.5
 
 
 def test_loss_is_reported_per_action_group():

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import torch
-from flyinghand.groundstation.autopilot.config import named_config
+from flyinghand.groundstation.autopilot.config import ACTConfig, named_config
 from flyinghand.groundstation.autopilot.data import ChunkDataset, Episode
 from flyinghand.groundstation.autopilot.features import POSE_DIM, encode_camera
 from flyinghand.groundstation.autopilot.model import ACT
@@ -44,6 +44,29 @@ def _synthetic_episode(rng: np.random.Generator, n: int, hw: tuple[int, int]) ->
     )
 
 
+def counted_flops(model: ACT, cfg: ACTConfig) -> tuple[float, float]:
+    """(training step, inference query) floating-point operations of ``model``, counted by
+    torch's ``FlopCounterMode`` on one forward pass (matmuls and convolutions); a training
+    step is taken as 3x its forward at the config's batch (the backward pass ~2x), since the
+    counter cannot follow this torch's backward through its module hooks."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    b, (h, w), k, dim = cfg.batch, cfg.image_hw, cfg.chunk, model.action_dim
+    images = torch.zeros(b, model.cameras, 3, h, w)
+    state, actions = torch.zeros(b, dim), torch.zeros(b, k, dim)
+    was_training = model.training
+    try:
+        model.train()
+        with FlopCounterMode(display=False) as train_count:
+            model(images, state, actions, torch.zeros(b, k, dtype=torch.bool))
+        model.eval()
+        with FlopCounterMode(display=False) as query_count:
+            model(images[:1], state[:1])
+    finally:
+        model.train(was_training)
+    return 3.0 * train_count.get_total_flops(), float(query_count.get_total_flops())
+
+
 def bench_config(name: str, chunks: int, steps: int) -> dict[str, float]:
     cfg = named_config(name)
     rng = np.random.default_rng(0)
@@ -64,6 +87,9 @@ def bench_config(name: str, chunks: int, steps: int) -> dict[str, float]:
         f"{name}_chunk": cfg.chunk,
         **percentiles(times, f"{name}_inference", "ms"),
     }
+    train_flop, query_flop = counted_flops(policy.model, cfg)
+    figures[f"{name}_train_step_tflop"] = train_flop / 1e12
+    figures[f"{name}_inference_gflop"] = query_flop / 1e9
     if steps > 0:
         ds = ChunkDataset([_synthetic_episode(rng, 200, cfg.image_hw)], cfg.chunk, cfg.image_hw)
         trainer = Trainer(cfg, ds, None, norm, norm, "cpu", 0)
