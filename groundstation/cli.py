@@ -280,6 +280,13 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", default="artifacts", help="folder for the PNG plots")
     tr.add_argument("--workers", type=int, default=0, help="parallel runs (default: cores)")
     tr.add_argument(
+        "--disturbances",
+        default="default",
+        metavar="SETS",
+        help="comma-separated disturbance sets, each flown on the same seeds: default, "
+        "identified (a well-identified vehicle: mass ±2 %%, CoM ≤ 5 mm, inertia ±5 %%)",
+    )
+    tr.add_argument(
         "--controllers",
         nargs="+",
         choices=list(EXPERIMENT_I),

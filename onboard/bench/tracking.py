@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from flyinghand.onboard.bench.flight import TRAJECTORIES, fly
 from flyinghand.onboard.controllers import EXPERIMENT_I
+from flyinghand.onboard.twin.disturbances import disturbance_set
 from flyinghand.shared.vehicle import load_vehicle_params
 
 PAPER_CM = {  # Table "tracking" of the paper, hardware, mean over 3 repeats
@@ -33,8 +35,8 @@ LABELS = {
 }
 
 
-def _run(job: tuple[str, str, int, float]) -> dict:
-    controller, trajectory, seed, seconds = job
+def _run(job: tuple[str, str, str, int, float]) -> dict:
+    disturbances, controller, trajectory, seed, seconds = job
     params = load_vehicle_params()
     t0 = time.perf_counter()
     f = fly(
@@ -43,8 +45,10 @@ def _run(job: tuple[str, str, int, float]) -> dict:
         TRAJECTORIES[trajectory],
         seconds=seconds,
         seed=seed,
+        disturbances=disturbance_set(disturbances),
     )
     return {
+        "disturbances": disturbances,
         "controller": controller,
         "trajectory": trajectory,
         "seed": seed,
@@ -100,55 +104,95 @@ def acceptance(table: dict[str, dict[str, tuple[float, float]]]) -> dict[str, bo
     return checks
 
 
+def parse_sets(text: str) -> list[str]:
+    sets = [x.strip() for x in text.split(",") if x.strip()]
+    for name in sets:
+        disturbance_set(name)  # an unknown name fails here, naming the choices
+    if not sets or len(set(sets)) != len(sets):
+        raise ValueError(f"--disturbances {text!r}: give each set once, e.g. default,identified")
+    return sets
+
+
+def _table(
+    results: list[dict], controllers: list[str], dset: str
+) -> dict[str, dict[str, tuple[float, float]]]:
+    table: dict[str, dict[str, tuple[float, float]]] = {c: {} for c in controllers}
+    for c in controllers:
+        for t in TRAJECTORIES:
+            vals = [
+                r["rmse_cm"]
+                for r in results
+                if r["disturbances"] == dset and r["controller"] == c and r["trajectory"] == t
+            ]
+            table[c][t] = (float(np.mean(vals)), float(np.std(vals)))
+    return table
+
+
 def run_bench_tracking(args: argparse.Namespace) -> int:
+    try:
+        sets = parse_sets(args.disturbances)
+    except ValueError as exc:
+        print(f"flyinghand bench tracking: {exc}", file=sys.stderr)
+        return 2
     seeds = list(range(args.seeds))
     controllers = args.controllers or list(EXPERIMENT_I)
-    jobs = [(c, t, s, args.seconds) for t in TRAJECTORIES for c in controllers for s in seeds]
+    jobs = [
+        (d, c, t, s, args.seconds)
+        for d in sets
+        for t in TRAJECTORIES
+        for c in controllers
+        for s in seeds
+    ]
     workers = args.workers or min(len(os.sched_getaffinity(0)), len(jobs))
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=workers) as pool:
         results = list(pool.map(_run, jobs))
     wall = time.perf_counter() - t0
-    table = {c: {} for c in controllers}
-    for c in controllers:
-        for t in TRAJECTORIES:
-            vals = [r["rmse_cm"] for r in results if r["controller"] == c and r["trajectory"] == t]
-            table[c][t] = (float(np.mean(vals)), float(np.std(vals)))
-    print(
-        f"\n## flyinghand bench tracking ({args.seconds:.0f} s per run, seeds {seeds}, "
-        f"default disturbances)\n"
-    )
-    print("| method | setpoint (cm) | ellipse (cm) | figure-8 (cm) |")
-    print("|---|---|---|---|")
-    for c in controllers:
-        cells = []
-        for t in TRAJECTORIES:
-            m, s = table[c][t]
-            paper = PAPER_CM.get(c, {}).get(t)
-            cells.append(f"{m:.2f} ± {s:.2f}" + (f" (paper {paper:.2f})" if paper else ""))
-        print(f"| {LABELS[c]} | " + " | ".join(cells) + " |")
-    crashed = [r for r in results if r["crashed"]]
-    print(f"\ncrashed runs: {len(crashed)}; wall time {wall:.0f} s on {workers} workers")
-    checks = acceptance(table)
-    for name, ok in checks.items():
-        print(f"- {name}: {'holds' if ok else 'FAILS'}")
+    figures: dict[str, float | int | bool] = {}
+    for dset in sets:
+        # The default set keeps its keys as before; another set's are prefixed with its name.
+        pre = "" if dset == "default" else f"{dset}_"
+        table = _table(results, controllers, dset)
+        print(
+            f"\n## flyinghand bench tracking ({args.seconds:.0f} s per run, seeds {seeds}, "
+            f"{dset} disturbances)\n"
+        )
+        print("| method | setpoint (cm) | ellipse (cm) | figure-8 (cm) |")
+        print("|---|---|---|---|")
+        for c in controllers:
+            cells = []
+            for t in TRAJECTORIES:
+                m, s = table[c][t]
+                paper = PAPER_CM.get(c, {}).get(t)
+                cells.append(f"{m:.2f} ± {s:.2f}" + (f" (paper {paper:.2f})" if paper else ""))
+            print(f"| {LABELS[c]} | " + " | ".join(cells) + " |")
+        crashed = [r for r in results if r["disturbances"] == dset and r["crashed"]]
+        print(f"\ncrashed runs: {len(crashed)}")
+        checks = acceptance(table)
+        for name, ok in checks.items():
+            print(f"- {name}: {'holds' if ok else 'FAILS'}")
+        for c in controllers:
+            for t in TRAJECTORIES:
+                figures[f"{pre}{c}_{t}_rmse_cm_mean"] = table[c][t][0]
+                figures[f"{pre}{c}_{t}_rmse_cm_std"] = table[c][t][1]
+        figures[f"{pre}crashed_runs"] = len(crashed)
+        figures.update({f"check_{pre}{k}": v for k, v in checks.items()})
+    print(f"\nwall time {wall:.0f} s on {workers} workers")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    first = [r for r in results if r["disturbances"] == sets[0]]
     for t in TRAJECTORIES:
-        _plot(results, t, out / f"tracking_{t}.png")
-    figures = {f"{c}_{t}_rmse_cm_mean": table[c][t][0] for c in controllers for t in TRAJECTORIES}
-    figures.update(
-        {f"{c}_{t}_rmse_cm_std": table[c][t][1] for c in controllers for t in TRAJECTORIES}
-    )
-    figures["crashed_runs"] = len(crashed)
-    figures.update({f"check_{k}": v for k, v in checks.items()})
+        _plot(first, t, out / f"tracking_{t}.png")
     figures["seeds"] = len(seeds)
     figures["seconds_per_run"] = args.seconds
     if args.json:
         runs = [{k: v for k, v in r.items() if k not in ("target", "achieved")} for r in results]
         Path(args.json).write_text(
-            json.dumps({"bench": "tracking", **figures, "runs": runs}, indent=2) + "\n"
+            json.dumps(
+                {"bench": "tracking", "disturbances": sets, **figures, "runs": runs}, indent=2
+            )
+            + "\n"
         )
         print(f"wrote {args.json}")
-    print(f"plots in {out}/tracking_*.png")
+    print(f"plots ({sets[0]} disturbances) in {out}/tracking_*.png")
     return 0

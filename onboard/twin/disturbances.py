@@ -61,6 +61,27 @@ class DisturbanceConfig:
             encoder_quantisation=False,
         )
 
+    @classmethod
+    def identified(cls) -> DisturbanceConfig:
+        """A well-identified vehicle (weighed, CoM balanced, inertia from CAD checked by a
+        swing test): mass within 2 %, CoM within 5 mm, inertia within 5 %; wind, sensors and
+        the arm's mismatch as by default."""
+        return dataclasses.replace(
+            cls(), mass_scale=0.02, inertia_scale=0.05, com_offset_m=(0.0, 0.005)
+        )
+
+
+DISTURBANCE_SETS = ("default", "identified")
+"""Named disturbance sets (``bench tracking --disturbances``)."""
+
+
+def disturbance_set(name: str) -> DisturbanceConfig:
+    if name == "default":
+        return DisturbanceConfig()
+    if name == "identified":
+        return DisturbanceConfig.identified()
+    raise ValueError(f"unknown disturbance set {name!r}: choose from {', '.join(DISTURBANCE_SETS)}")
+
 
 DEFAULT_SEED = 0
 
