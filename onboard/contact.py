@@ -47,7 +47,7 @@ class ContactConfig:
     latches in nine 60 s tracking runs without this condition)."""
     hold_push_n: float = 6.0
     """Largest pushback the L1 compensation may answer while latched (N): well under the
-    ~18 N the jaws hold a peg with, above ``release_push_n`` so a real contact stays latched."""
+    ~18 N the jaws hold a peg with, above ``probe_push_n`` so a held contact does not creep."""
     probe_push_n: float = 3.0
     """Below this pushback the limit creeps forward (N)."""
     probe_speed: float = 0.02
