@@ -38,7 +38,11 @@ from flyinghand.shared.rotations import Array
 
 @dataclass(frozen=True)
 class ContactConfig:
-    enabled: bool = True
+    enabled: bool = False
+    """Off unless asked for (``flyinghand eval --contact-guard``): on by default it latched on
+    a scripted insertion's brush with the hole's rim (peg seed 1: success at 7.1 s instead of
+    4.9 s) and so broke open-loop replay of that demo, which then did not latch. A faster
+    release for such transient contacts comes first."""
     latch_push_n: float = 10.0
     """Pushback along the tool axis (N) that means the tool is blocked."""
     latch_lead_m: float = 0.01

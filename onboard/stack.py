@@ -74,7 +74,7 @@ class StackConfig:
     mpc: MPCConfig | None = field(default=None, hash=False)
     """The MPC's weights, horizon and solver options (None: the paper's)."""
     contact: ContactConfig = ContactConfig()
-    """The contact guard (``onboard/contact.py``); ``ContactConfig(enabled=False)``: none."""
+    """The contact guard (``onboard/contact.py``): off by default; ``enabled=True`` turns it on."""
     hardware_config: Path | None = None
     """``hw.toml`` of the hardware backend (required with ``backend="hardware"``)."""
 

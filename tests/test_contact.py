@@ -14,6 +14,7 @@ from flyinghand.shared.pose import EEPose
 
 X = np.array([1.0, 0.0, 0.0])
 EYE = np.eye(3)
+ON = ContactConfig(enabled=True)
 DT = 0.01
 
 
@@ -32,7 +33,7 @@ def pushing(n: float) -> np.ndarray:
 
 
 def test_latches_on_a_pushback_free_flight_does_not_reach_and_holds_the_reference_at_the_plane():
-    g = ContactGuard()
+    g = ContactGuard(ON)
     ee, goal = np.array([0.2, 0.05, 1.5]), np.array([0.26, 0.05, 1.5])
     # Up to 7 N back along the tool is what free flight shows on the same approaches.
     for n in (0.0, 5.0, 7.0, 9.9):
@@ -56,7 +57,7 @@ def test_latches_on_a_pushback_free_flight_does_not_reach_and_holds_the_referenc
 
 
 def test_the_limit_probes_forward_only_while_nothing_pushes_and_never_far_ahead_of_the_ee():
-    c = ContactConfig()
+    c = ON
     g = ContactGuard(c)
     ee, goal = np.array([0.2, 0.0, 1.5]), np.array([0.3, 0.0, 1.5])
     k = g.update(0.0, DT, ee, EYE, ahead(ee), goal, pushing(12.0))
@@ -82,7 +83,7 @@ def test_the_limit_probes_forward_only_while_nothing_pushes_and_never_far_ahead_
 
 
 def test_a_goal_behind_the_plane_releases_and_a_disabled_guard_never_latches():
-    g = ContactGuard()
+    g = ContactGuard(ON)
     ee = np.array([0.2, 0.0, 1.5])
     g.update(0.0, DT, ee, EYE, ahead(ee), ee + 0.05 * X, pushing(12.0))
     assert g.contact is not None
