@@ -41,6 +41,25 @@ def vehicle_state():
     return make
 
 
+def make_telemetry(**fields) -> msg.Telemetry:
+    """A Telemetry message of a tracking MPC + L1 tick with nothing wrong; keyword arguments
+    override its fields."""
+    zeros6 = (0.0,) * 6
+    rest = {
+        "controller": "mpc+l1",
+        "mode": msg.Mode.TRACKING,
+        "tick_ms": 5.0,
+        "period_ms": 10.0,
+        "overruns": 0,
+        "ee_error_m": 0.01,
+        "wrench_cmd": zeros6,
+        "rotor_thrusts": zeros6,
+        "saturated": False,
+        "theta_cmd": (0.0,) * 4,
+    }
+    return msg.Telemetry(**(rest | fields))
+
+
 def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
     """``predicate()``'s first truthy value within ``timeout`` s, else an error naming ``what``."""
     deadline = time.monotonic() + timeout

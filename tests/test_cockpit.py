@@ -1,32 +1,16 @@
 """Operator-side lines built from onboard telemetry."""
 
+from conftest import make_telemetry
 from flyinghand.groundstation.cockpit import link_health
 from flyinghand.shared import messages as msg
 
 
-def _telemetry(**counters) -> msg.Telemetry:
-    zeros6 = (0.0,) * 6
-    return msg.Telemetry(
-        controller="mpc+l1",
-        mode=msg.Mode.TRACKING,
-        tick_ms=5.0,
-        period_ms=10.0,
-        overruns=0,
-        ee_error_m=0.01,
-        wrench_cmd=zeros6,
-        rotor_thrusts=zeros6,
-        saturated=False,
-        theta_cmd=(0.0,) * 4,
-        **counters,
-    )
-
-
 def test_a_healthy_link_says_nothing():
-    assert link_health(_telemetry()) is None
+    assert link_health(make_telemetry()) is None
 
 
 def test_the_link_line_names_only_what_happened():
-    line = link_health(_telemetry(oversize_payloads=3, rejections_suppressed=120))
+    line = link_health(make_telemetry(oversize_payloads=3, rejections_suppressed=120))
     assert line == "onboard link: 3 oversize payloads, 120 rejections summarised"
 
 
@@ -92,12 +76,14 @@ def test_the_battery_as_the_status_bar_shows_it():
     from flyinghand.groundstation.cockpit import battery_text
 
     assert battery_text(None) == "battery –"
-    assert battery_text(_telemetry()) == "battery –"  # a backend that does not measure it
-    assert battery_text(_telemetry(battery_v=23.46, battery_charge=0.781)) == "battery 23.5 V 78 %"
-    assert battery_text(_telemetry(battery_v=21.9, battery_charge=0.2)) == (
+    assert battery_text(make_telemetry()) == "battery –"  # a backend that does not measure it
+    assert (
+        battery_text(make_telemetry(battery_v=23.46, battery_charge=0.781)) == "battery 23.5 V 78 %"
+    )
+    assert battery_text(make_telemetry(battery_v=21.9, battery_charge=0.2)) == (
         "**battery 21.9 V 20 % LOW: land**"
     )
-    assert battery_text(_telemetry(battery_v=24.0)) == "battery 24.0 V"  # charge unknown
+    assert battery_text(make_telemetry(battery_v=24.0)) == "battery 24.0 V"  # charge unknown
 
 
 def test_the_arming_line_says_why_not_and_nothing_while_flying():

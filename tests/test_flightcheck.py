@@ -1,26 +1,13 @@
 """The flight check's diagnosis of a low state rate: a slow loop or states lost on the way."""
 
 import pytest
+from conftest import make_telemetry
 from flyinghand.groundstation.flightcheck import _rate_problem, _where_states_went
 from flyinghand.shared import messages as msg
-from flyinghand.shared.messages import Mode
 
 
 def telemetry(late: int, overruns: int, superseded: int) -> msg.Telemetry:
-    return msg.Telemetry(
-        controller="mpc",
-        mode=Mode.TRACKING,
-        tick_ms=4.0,
-        period_ms=10.0,
-        overruns=overruns,
-        ee_error_m=0.0,
-        wrench_cmd=(0.0,) * 6,
-        rotor_thrusts=(0.0,) * 6,
-        saturated=False,
-        theta_cmd=(0.0,) * 4,
-        late_ticks=late,
-        messages_superseded=superseded,
-    )
+    return make_telemetry(overruns=overruns, late_ticks=late, messages_superseded=superseded)
 
 
 def test_a_slow_loop_is_told_apart_from_states_lost_on_the_link(vehicle_state):

@@ -3,6 +3,7 @@
 import cv2
 import numpy as np
 import pytest
+from conftest import make_telemetry
 from flyinghand.groundstation.framegate import FrameGate, parse_shown
 from flyinghand.groundstation.telemetry import PLOTS, LatencyMonitor, TelemetryHistory
 from flyinghand.shared import messages as msg
@@ -11,19 +12,8 @@ from flyinghand.webui.frametag import FrameTagError, read_tag, tag_jpeg
 
 
 def telemetry(err_m: float, solve_ms: float, l1=(0.0,) * 6) -> msg.Telemetry:
-    return msg.Telemetry(
-        controller="mpc",
-        mode=Mode.TRACKING,
-        tick_ms=1.0,
-        period_ms=10.0,
-        overruns=0,
-        ee_error_m=err_m,
-        wrench_cmd=(0.0,) * 6,
-        rotor_thrusts=(0.0,) * 6,
-        saturated=False,
-        theta_cmd=(0.0,) * 4,
-        l1_wrench=l1,
-        solve_ms=solve_ms,
+    return make_telemetry(
+        controller="mpc", tick_ms=1.0, ee_error_m=err_m, l1_wrench=l1, solve_ms=solve_ms
     )
 
 
