@@ -67,7 +67,6 @@ class Contact:
     """EE position when the contact latched (world, m)."""
     axis: Array
     """The tool axis then (world, unit)."""
-    t: float
     limit: float = 0.0
     """How far past ``point`` along ``axis`` the reference may go now (m)."""
 
@@ -90,7 +89,6 @@ class ContactGuard:
 
     def update(
         self,
-        t: float,
         dt: float,
         ee_pos: Array,
         ee_R: Array,
@@ -108,7 +106,7 @@ class ContactGuard:
             axis = ee_R[:, 0]
             lead = float((ref_pos - ee_pos) @ axis)
             if self.pushback(force_W, axis) > c.latch_push_n and lead > c.latch_lead_m:
-                self.contact = Contact(ee_pos.copy(), axis.copy(), t)
+                self.contact = Contact(ee_pos.copy(), axis.copy())
                 self.latches += 1
             return self.contact
         off = ee_pos - k.point

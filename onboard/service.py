@@ -364,7 +364,7 @@ class OnboardService:
             # Arming (a flight controller's handshake): the reference waits with the vehicle, so
             # the take-off starts from where it is once the rotors turn.
             self.shaper.reset(Reference(est.ee_pos.copy(), est.ee_R.copy(), est.theta.copy()))
-        ref = self._guard_contact(now, est, goal, self.shaper.step(goal, dt))
+        ref = self._guard_contact(est, goal, self.shaper.step(goal, dt))
         output: ControlOutput | None = None
         saturated = False
         if self.mode in FLYING:
@@ -397,9 +397,7 @@ class OnboardService:
             cb(rec)
         return rec
 
-    def _guard_contact(
-        self, now: float, est: StateEstimate, goal: Goal, ref: Reference
-    ) -> Reference:
+    def _guard_contact(self, est: StateEstimate, goal: Goal, ref: Reference) -> Reference:
         """The tracked reference under the contact guard (``contact.py``): it reads the L1
         force estimate, so it acts only where one runs, and only while a pilot tracks."""
         l1 = getattr(self._active, "l1", None)
@@ -410,7 +408,7 @@ class OnboardService:
             return ref
         before = self.contact.contact
         k = self.contact.update(
-            now, self.clock.period, est.ee_pos, est.ee_R, ref.ee_pos, goal.ee.pos, l1.s.force_W
+            self.clock.period, est.ee_pos, est.ee_R, ref.ee_pos, goal.ee.pos, l1.s.force_W
         )
         if k is not None and before is None:
             log.info("contact: tool blocked at %s, holding", np.round(k.point, 3).tolist())

@@ -37,13 +37,13 @@ def test_latches_on_a_pushback_free_flight_does_not_reach_and_holds_the_referenc
     ee, goal = np.array([0.2, 0.05, 1.5]), np.array([0.26, 0.05, 1.5])
     # Up to 7 N back along the tool is what free flight shows on the same approaches.
     for n in (0.0, 5.0, 7.0, 9.9):
-        assert g.update(0.0, DT, ee, EYE, ahead(ee), goal, pushing(n)) is None
+        assert g.update(DT, ee, EYE, ahead(ee), goal, pushing(n)) is None
     # Sideways and along-axis *pulls* (a drawer resisting) are no pushback.
-    assert g.update(0.0, DT, ee, EYE, ahead(ee), goal, np.array([15.0, 0.0, 0.0])) is None
-    assert g.update(0.0, DT, ee, EYE, ahead(ee), goal, np.array([0.0, 15.0, 0.0])) is None
+    assert g.update(DT, ee, EYE, ahead(ee), goal, np.array([15.0, 0.0, 0.0])) is None
+    assert g.update(DT, ee, EYE, ahead(ee), goal, np.array([0.0, 15.0, 0.0])) is None
     # A push with no lead (a gust on a hover: the reference where the EE is) is no contact.
-    assert g.update(0.5, DT, ee, EYE, ee + 0.005 * X, goal, pushing(12.0)) is None
-    k = g.update(1.0, DT, ee, EYE, ahead(ee), goal, pushing(12.0))
+    assert g.update(DT, ee, EYE, ee + 0.005 * X, goal, pushing(12.0)) is None
+    k = g.update(DT, ee, EYE, ahead(ee), goal, pushing(12.0))
     assert k is not None and g.latches == 1
     np.testing.assert_allclose(k.point, ee)
     # A reference 3 cm into the surface, 1 cm to the side, moving in: back to the plane,
@@ -60,23 +60,23 @@ def test_the_limit_probes_forward_only_while_nothing_pushes_and_never_far_ahead_
     c = ON
     g = ContactGuard(c)
     ee, goal = np.array([0.2, 0.0, 1.5]), np.array([0.3, 0.0, 1.5])
-    k = g.update(0.0, DT, ee, EYE, ahead(ee), goal, pushing(12.0))
-    for i in range(50):  # 0.5 s pressed at the cap: the surface is there, the limit stays
-        g.update(DT * i, DT, ee, EYE, ahead(ee), goal, pushing(c.hold_push_n))
+    k = g.update(DT, ee, EYE, ahead(ee), goal, pushing(12.0))
+    for _ in range(50):  # 0.5 s pressed at the cap: the surface is there, the limit stays
+        g.update(DT, ee, EYE, ahead(ee), goal, pushing(c.hold_push_n))
     assert k.limit == 0.0
-    for i in range(100):  # 1 s with nothing pushing while the EE does not move: 5 mm, no more
-        g.update(DT * i, DT, ee, EYE, ahead(ee), goal, pushing(0.0))
+    for _ in range(100):  # 1 s with nothing pushing while the EE does not move: 5 mm, no more
+        g.update(DT, ee, EYE, ahead(ee), goal, pushing(0.0))
     assert k.limit == pytest.approx(c.probe_lead_m)
     # The EE following the creeping limit in (over the hole): at the probe speed...
     x = ee.copy()
-    for i in range(50):
+    for _ in range(50):
         x[0] = 0.2 + k.limit - 0.001
-        assert g.update(DT * i, DT, x, EYE, ahead(x), goal, pushing(0.0)) is k
+        assert g.update(DT, x, EYE, ahead(x), goal, pushing(0.0)) is k
         assert k.limit <= x[0] - 0.2 + c.probe_lead_m + 1e-12
     # ...until it is release_depth_m past the plane: nothing there any more.
-    for i in range(200):
+    for _ in range(200):
         x[0] = 0.2 + k.limit
-        if g.update(DT * i, DT, x, EYE, ahead(x), goal, pushing(0.0)) is None:
+        if g.update(DT, x, EYE, ahead(x), goal, pushing(0.0)) is None:
             break
     assert g.contact is None
     assert x[0] - 0.2 == pytest.approx(c.release_depth_m, abs=c.probe_speed * DT + 1e-9)
@@ -85,11 +85,11 @@ def test_the_limit_probes_forward_only_while_nothing_pushes_and_never_far_ahead_
 def test_a_goal_behind_the_plane_releases_and_a_disabled_guard_never_latches():
     g = ContactGuard(ON)
     ee = np.array([0.2, 0.0, 1.5])
-    g.update(0.0, DT, ee, EYE, ahead(ee), ee + 0.05 * X, pushing(12.0))
+    g.update(DT, ee, EYE, ahead(ee), ee + 0.05 * X, pushing(12.0))
     assert g.contact is not None
-    assert g.update(0.1, DT, ee, EYE, ee, ee - 0.01 * X, pushing(12.0)) is None  # it withdraws
+    assert g.update(DT, ee, EYE, ee, ee - 0.01 * X, pushing(12.0)) is None  # it withdraws
     off = ContactGuard(ContactConfig(enabled=False))
-    assert off.update(0.0, DT, ee, EYE, ahead(ee), ee + 0.05 * X, pushing(50.0)) is None
+    assert off.update(DT, ee, EYE, ahead(ee), ee + 0.05 * X, pushing(50.0)) is None
 
 
 def test_the_l1_estimate_may_not_push_back_past_the_hold_force_while_latched(params):
