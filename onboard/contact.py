@@ -32,7 +32,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from flyinghand.onboard.controller import Reference
-from flyinghand.onboard.l1 import L1Adaptation
+from flyinghand.onboard.l1 import L1Adaptation, pushback
 from flyinghand.shared.rotations import Array
 
 
@@ -81,12 +81,6 @@ class ContactGuard:
     def reset(self) -> None:
         self.contact = None
 
-    @staticmethod
-    def pushback(force_W: Array, tool_axis: Array) -> float:
-        """The estimated external force pointing back along the tool (N; > 0 pushes the tool
-        back towards the vehicle)."""
-        return -float(force_W @ tool_axis)
-
     def update(
         self,
         dt: float,
@@ -105,13 +99,13 @@ class ContactGuard:
         if k is None:
             axis = ee_R[:, 0]
             lead = float((ref_pos - ee_pos) @ axis)
-            if self.pushback(force_W, axis) > c.latch_push_n and lead > c.latch_lead_m:
+            if pushback(force_W, axis) > c.latch_push_n and lead > c.latch_lead_m:
                 self.contact = Contact(ee_pos.copy(), axis.copy())
                 self.latches += 1
             return self.contact
         off = ee_pos - k.point
         depth = float(off @ k.axis)
-        if self.pushback(force_W, k.axis) < c.probe_push_n:
+        if pushback(force_W, k.axis) < c.probe_push_n:
             # Never more than probe_lead_m ahead of the EE: a lead the EE cannot follow is a
             # push (~7 N per cm from the MPC), and it crept the peg back through the jaws.
             k.limit = min(k.limit + c.probe_speed * dt, max(k.limit, depth + c.probe_lead_m))

@@ -59,6 +59,12 @@ def _gain(a: float, dt: float) -> float:
     return -a * e / (e - 1.0)
 
 
+def pushback(force_W: Array, axis: Array) -> float:
+    """An external force's component pointing back along ``axis`` (N; > 0: it pushes a tool
+    on that axis back towards the vehicle)."""
+    return -float(force_W @ axis)
+
+
 def _lpf(y: Array, u: Array, cutoff: float, dt: float) -> Array:
     return y + (1.0 - np.exp(-cutoff * dt)) * (u - y)
 
@@ -107,7 +113,7 @@ class L1Adaptation:
             )
             if self.pushback_cap is not None:
                 axis, most = self.pushback_cap
-                push = -float(s.force_W @ axis)
+                push = pushback(s.force_W, axis)
                 if push > most:
                     s.force_W = s.force_W + (push - most) * axis
             s.torque_stage1 = _lpf(s.torque_stage1, sig_t, c.torque_cutoffs[0], dt)
