@@ -38,13 +38,14 @@ from flyinghand.shared.rotations import Array
 
 @dataclass(frozen=True)
 class ContactConfig:
-    enabled: bool = False
-    """Off unless asked for (``flyinghand eval --contact-guard``): on by default it latched on
-    a scripted insertion's brush with the hole's rim (peg seed 1: success at 7.1 s instead of
-    4.9 s) and so broke open-loop replay of that demo, which then did not latch. A faster
-    release for such transient contacts comes first."""
+    enabled: bool = True
     latch_push_n: float = 10.0
-    """Pushback along the tool axis (N) that means the tool is blocked."""
+    """Pushback along the tool axis (N) that means the tool is blocked..."""
+    latch_dwell_s: float = 0.03
+    """...for this long without a break (s): a brush with a hole's rim on the way in is one
+    tick over it (scripted peg seed 1: 10.2 N for 10 ms, then the peg slid in), a jam 9-44
+    ticks, reached 0.21-0.39 s before the peg reached the wrist (the learned peg crashes).
+    Without the dwell the guard latched on that brush and held a good insertion for 2.3 s."""
     latch_lead_m: float = 0.01
     """...while the reference leads the EE along the axis by this much (m): the tool is driven
     forward and does not follow. A gust on a hover pushes back too, with no lead (two false
@@ -77,9 +78,12 @@ class ContactGuard:
         self.contact: Contact | None = None
         self.latches = 0
         """Contacts latched since start (telemetry and tests)."""
+        self.blocked_s = 0.0
+        """How long the latch condition has held without a break (s)."""
 
     def reset(self) -> None:
         self.contact = None
+        self.blocked_s = 0.0
 
     def update(
         self,
@@ -99,7 +103,10 @@ class ContactGuard:
         if k is None:
             axis = ee_R[:, 0]
             lead = float((ref_pos - ee_pos) @ axis)
-            if pushback(force_W, axis) > c.latch_push_n and lead > c.latch_lead_m:
+            blocked = pushback(force_W, axis) > c.latch_push_n and lead > c.latch_lead_m
+            self.blocked_s = self.blocked_s + dt if blocked else 0.0
+            # The tick that completes the dwell counts: 1e-9 absorbs the float sum of dt.
+            if self.blocked_s >= c.latch_dwell_s - 1e-9:
                 self.contact = Contact(ee_pos.copy(), axis.copy())
                 self.latches += 1
             return self.contact

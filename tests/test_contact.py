@@ -32,6 +32,14 @@ def pushing(n: float) -> np.ndarray:
     return -n * X
 
 
+def press(g: ContactGuard, ee: np.ndarray, goal: np.ndarray, n: float = 12.0):
+    """Drive the tool into something that pushes back with ``n`` for the latch's dwell."""
+    ticks = round(g.config.latch_dwell_s / DT)
+    for _ in range(ticks - 1):
+        assert g.update(DT, ee, EYE, ahead(ee), goal, pushing(n)) is None
+    return g.update(DT, ee, EYE, ahead(ee), goal, pushing(n))
+
+
 def test_latches_on_a_pushback_free_flight_does_not_reach_and_holds_the_reference_at_the_plane():
     g = ContactGuard(ON)
     ee, goal = np.array([0.2, 0.05, 1.5]), np.array([0.26, 0.05, 1.5])
@@ -42,8 +50,13 @@ def test_latches_on_a_pushback_free_flight_does_not_reach_and_holds_the_referenc
     assert g.update(DT, ee, EYE, ahead(ee), goal, np.array([15.0, 0.0, 0.0])) is None
     assert g.update(DT, ee, EYE, ahead(ee), goal, np.array([0.0, 15.0, 0.0])) is None
     # A push with no lead (a gust on a hover: the reference where the EE is) is no contact.
-    assert g.update(DT, ee, EYE, ee + 0.005 * X, goal, pushing(12.0)) is None
-    k = g.update(DT, ee, EYE, ahead(ee), goal, pushing(12.0))
+    for _ in range(10):
+        assert g.update(DT, ee, EYE, ee + 0.005 * X, goal, pushing(12.0)) is None
+    # A brush (a hole's rim on the way in) is over it for a tick or two, then gone.
+    assert ON.latch_dwell_s / DT == pytest.approx(3)
+    for n in (12.0, 12.0, 5.0, 12.0, 12.0, 2.0):
+        assert g.update(DT, ee, EYE, ahead(ee), goal, pushing(n)) is None
+    k = press(g, ee, goal)
     assert k is not None and g.latches == 1
     np.testing.assert_allclose(k.point, ee)
     # A reference 3 cm into the surface, 1 cm to the side, moving in: back to the plane,
@@ -60,7 +73,7 @@ def test_the_limit_probes_forward_only_while_nothing_pushes_and_never_far_ahead_
     c = ON
     g = ContactGuard(c)
     ee, goal = np.array([0.2, 0.0, 1.5]), np.array([0.3, 0.0, 1.5])
-    k = g.update(DT, ee, EYE, ahead(ee), goal, pushing(12.0))
+    k = press(g, ee, goal)
     for _ in range(50):  # 0.5 s pressed at the cap: the surface is there, the limit stays
         g.update(DT, ee, EYE, ahead(ee), goal, pushing(c.hold_push_n))
     assert k.limit == 0.0
@@ -85,11 +98,12 @@ def test_the_limit_probes_forward_only_while_nothing_pushes_and_never_far_ahead_
 def test_a_goal_behind_the_plane_releases_and_a_disabled_guard_never_latches():
     g = ContactGuard(ON)
     ee = np.array([0.2, 0.0, 1.5])
-    g.update(DT, ee, EYE, ahead(ee), ee + 0.05 * X, pushing(12.0))
+    press(g, ee, ee + 0.05 * X)
     assert g.contact is not None
     assert g.update(DT, ee, EYE, ee, ee - 0.01 * X, pushing(12.0)) is None  # it withdraws
     off = ContactGuard(ContactConfig(enabled=False))
-    assert off.update(DT, ee, EYE, ahead(ee), ee + 0.05 * X, pushing(50.0)) is None
+    for _ in range(10):
+        assert off.update(DT, ee, EYE, ahead(ee), ee + 0.05 * X, pushing(50.0)) is None
 
 
 def test_the_l1_estimate_may_not_push_back_past_the_hold_force_while_latched(params):

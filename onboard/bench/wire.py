@@ -8,10 +8,14 @@ sees what it sees on a bad Wi-Fi link: lost segments it must retransmit, queues,
 Per packet and direction: dropped with probability ``loss`` (or while ``partitioned``), else
 delivered ``delay_s`` plus a uniform ``±jitter_s`` after it arrived, never before the packet
 ahead of it (netem's jitter reorders packets unless it is given a rate; here they keep their
-order, as on one radio link). One thread relays both directions, under SCHED_FIFO (netem
+order, as on one radio link). One process relays both directions, under SCHED_FIFO (netem
 runs in the kernel, ahead of every process: a relay at normal priority on a busy 2-core
-machine added its own jitter of ~100 ms); it stops with ``close``. ``take_lateness`` says how
-late packets left against their due time, i.e. how faithful the emulation was.
+machine added its own jitter of ~100 ms). It is a process of its own, not a thread of the
+bench's: as a thread it had to take the bench's GIL for every packet, and a normal-priority
+thread holding it (the observer decoding states) made packets leave 39 ms late at p99 in one CI
+run; alone in its process it needs nothing another thread holds. The bench sets the faults and
+reads the counts over a control socket; ``close`` stops it. ``take_lateness`` says how late
+packets left against their due time, i.e. how faithful the emulation was.
 """
 
 from __future__ import annotations
@@ -19,14 +23,18 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import heapq
+import json
 import os
 import random
 import select
+import socket
 import struct
-import threading
+import subprocess
+import sys
 import time
 from collections import deque
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields
 
 from flyinghand.shared.realtime import take_realtime_priority
 
@@ -68,21 +76,21 @@ def open_tun(name: str) -> int:
     return fd
 
 
-class FaultWire:
-    """Relays packets between TUN fds ``a`` and ``b`` with ``faults`` applied."""
+class Relay:
+    """The wire itself, run by ``python -m flyinghand.onboard.bench.wire`` (``FaultWire``
+    starts it): packets between TUN fds ``a`` and ``b``, requests on ``control``."""
 
-    def __init__(self, a: int, b: int, *, seed: int = 0) -> None:
+    def __init__(self, a: int, b: int, control: socket.socket, seed: int) -> None:
         self.faults = Faults()
         self.counts = {a: WireCounts(), b: WireCounts()}
         self._peer = {a: b, b: a}
+        self._control = control
         self._rng = random.Random(seed)
         self._queue: list[tuple[float, int, int, bytes]] = []  # (due, seq, out fd, packet)
         self._last_due = {a: 0.0, b: 0.0}
         self._seq = 0
         self._late: deque[float] = deque(maxlen=500_000)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True, name="fault-wire")
-        self._thread.start()
+        self._requests = control.makefile("r")
 
     def _arrive(self, fd: int, packet: bytes, now: float) -> None:
         f, c = self.faults, self.counts[fd]
@@ -98,16 +106,30 @@ class FaultWire:
         self._seq += 1
         heapq.heappush(self._queue, (due, self._seq, out, packet))
 
-    def take_lateness(self) -> list[float]:
-        """Seconds each packet left after its due time, since the last call."""
-        out = list(self._late)
-        self._late.clear()
-        return out
+    def _answer(self) -> bool:
+        """Serve one request from the bench; False when it is gone or asks to stop."""
+        line = self._requests.readline()
+        if not line:
+            return False
+        req = json.loads(line)
+        if req.get("op") == "close":
+            return False
+        if req.get("op") == "faults":
+            self.faults = Faults(**req["faults"])
+            reply: object = None
+        elif req.get("op") == "counts":
+            reply = {str(fd): asdict(c) for fd, c in self.counts.items()}
+        else:  # take_lateness
+            reply = list(self._late)
+            self._late.clear()
+        self._control.sendall(json.dumps(reply).encode() + b"\n")
+        return True
 
-    def _run(self) -> None:
+    def run(self) -> None:
         take_realtime_priority(WIRE_RT_PRIORITY, "fault wire")
-        fds = list(self._peer)
-        while not self._stop.is_set():
+        ctl = self._control.fileno()
+        watched = [*self._peer, ctl]
+        while True:
             now = time.monotonic()
             while self._queue and self._queue[0][0] <= now:
                 due, _, out, packet = heapq.heappop(self._queue)
@@ -115,18 +137,90 @@ class FaultWire:
                     os.write(out, packet)
                 self._late.append(time.monotonic() - due)
             wait = min(0.05, self._queue[0][0] - now) if self._queue else 0.05
-            ready, _, _ = select.select(fds, [], [], max(0.0, wait))
+            ready, _, _ = select.select(watched, [], [], max(0.0, wait))
             now = time.monotonic()
             for fd in ready:
+                if fd == ctl:
+                    if not self._answer():
+                        return
+                    continue
                 for _ in range(256):  # bounded: the queue is served between batches
                     try:
                         packet = os.read(fd, MTU + 64)
                     except BlockingIOError:
                         break
                     except OSError:
-                        return  # the fd was closed under us: the wire is gone
+                        return  # the device is gone: so is the wire
                     self._arrive(fd, packet, now)
 
+
+class RemoteFaults(Faults):
+    """``Faults`` whose every change reaches the relay before the assignment returns."""
+
+    def __init__(self, send: Callable[[dict], object]) -> None:
+        super().__init__()
+        object.__setattr__(self, "_send", send)  # after __init__: the relay starts at Faults()
+
+    def __setattr__(self, name: str, value: object) -> None:
+        object.__setattr__(self, name, value)
+        send = self.__dict__.get("_send")
+        if send is not None:
+            now = {f.name: getattr(self, f.name) for f in fields(Faults)}
+            send({"op": "faults", "faults": now})
+
+
+class FaultWire:
+    """Relays packets between TUN fds ``a`` and ``b`` with ``faults`` applied, in a process of
+    its own (``Relay``); set ``faults`` fields at any time."""
+
+    def __init__(self, a: int, b: int, *, seed: int = 0) -> None:
+        self._ctl, theirs = socket.socketpair()
+        self._replies = self._ctl.makefile("r")
+        cmd = [sys.executable, "-m", __name__, str(a), str(b), str(theirs.fileno()), str(seed)]
+        self._proc = subprocess.Popen(cmd, pass_fds=(a, b, theirs.fileno()))
+        theirs.close()
+        self._fds = (a, b)
+        self.faults = RemoteFaults(self._call)
+
+    def _call(self, request: dict) -> object:
+        try:
+            self._ctl.sendall(json.dumps(request).encode() + b"\n")
+            line = self._replies.readline()
+        except OSError as e:
+            raise RuntimeError(f"the fault wire is gone: {e}") from e
+        if not line:
+            raise RuntimeError(f"the fault wire is gone (exit status {self._proc.poll()})")
+        return json.loads(line)
+
+    @property
+    def counts(self) -> dict[int, WireCounts]:
+        """Packets per input fd so far."""
+        got = self._call({"op": "counts"})
+        assert isinstance(got, dict)
+        return {int(fd): WireCounts(**c) for fd, c in got.items()}
+
+    def take_lateness(self) -> list[float]:
+        """Seconds each packet left after its due time, since the last call."""
+        got = self._call({"op": "take_lateness"})
+        assert isinstance(got, list)
+        return got
+
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5)
+        with contextlib.suppress(OSError):
+            self._ctl.sendall(b'{"op": "close"}\n')
+        try:
+            self._proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait(timeout=5)
+        self._replies.close()
+        self._ctl.close()
+
+
+def main() -> None:
+    a, b, control, seed = map(int, sys.argv[1:5])
+    Relay(a, b, socket.socket(fileno=control), seed).run()
+
+
+if __name__ == "__main__":
+    main()
