@@ -249,6 +249,12 @@ def _parser() -> argparse.ArgumentParser:
     mpc.add_argument("--ticks", type=int, default=3000, help="closed-loop ticks (100 Hz)")
     mpc.add_argument("--trajectory", choices=["setpoint", "ellipse", "figure8"], default="figure8")
     mpc.add_argument("--seed", type=int, default=0)
+    mpc.add_argument(
+        "--reference",
+        choices=["acados"],
+        help="also solve the flight's recorded problems with acados' SQP-RTI, tick by tick on "
+        "the same core, and print both (onboard/bench/acados_ref.py)",
+    )
     drv = bench_sub.add_parser(
         "drivers",
         help="hardware drivers against their emulators: servo cycle, MAVLink, mocap latency",

@@ -33,7 +33,9 @@ def report(
     print(f"| {'figure':<{width}} | value |")
     print(f"|{'-' * (width + 2)}|-------|")
     for k, v in figures.items():
-        text = f"{v:.3f}" if isinstance(v, float) else str(v)
+        text = str(v)
+        if isinstance(v, float):  # small figures (solution differences) keep their digits
+            text = f"{v:.2e}" if 0 < abs(v) < 1e-3 else f"{v:.3f}"
         print(f"| {k:<{width}} | {text} |")
     if json_path:
         out = {

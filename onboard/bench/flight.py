@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from flyinghand.onboard.controllers import ControllerName
 from flyinghand.onboard.lockstep import Lockstep
-from flyinghand.onboard.service import TickRecord
+from flyinghand.onboard.service import OnboardService, TickRecord
 from flyinghand.onboard.stack import StackConfig, build_stack
 from flyinghand.onboard.twin.disturbances import DisturbanceConfig
 from flyinghand.shared.rotations import Array
@@ -65,9 +65,10 @@ def fly(
     seed: int = 0,
     disturbances: DisturbanceConfig | None = None,
     on_tick: Callable[[TickRecord], None] | None = None,
+    on_start: Callable[[OnboardService], None] | None = None,
 ) -> Flight:
     """Hover at trajectory(0), track for ``seconds`` with stack ``controller``; the error is the
-    twin's true EE."""
+    twin's true EE. ``on_start`` sees the service once it is built, before the first tick."""
     cfg = StackConfig(
         controller=controller,
         clock="lockstep",
@@ -78,6 +79,8 @@ def fly(
         disturbances=DisturbanceConfig() if disturbances is None else disturbances,
     )
     run = Lockstep(build_stack(cfg, params=params))
+    if on_start is not None:
+        on_start(run.service)
     twin = run.service.backend
     flight = Flight()
     run.target(trajectory(0.0))

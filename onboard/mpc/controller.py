@@ -13,7 +13,7 @@ from flyinghand.onboard.estimator import StateEstimate
 from flyinghand.onboard.mpc.config import MPCConfig
 from flyinghand.onboard.mpc.model import NU, NX
 from flyinghand.onboard.mpc.ocp import N_WALLS, NR, P
-from flyinghand.onboard.mpc.solver import RTISolver
+from flyinghand.onboard.mpc.solver import RTISolver, shift_plan
 from flyinghand.shared.kinematics import arm_mass_moment
 from flyinghand.shared.messages import FALLBACK
 from flyinghand.shared.rotations import cross3, matrix_to_quat
@@ -91,15 +91,6 @@ class MPCController(Controller):
         p[:, P["floor"]] = floor_z
         p[:, P["walls"]] = self._walls
 
-    def _shift_guess(self, elapsed: float) -> None:
-        # Advance the plan by the time that passed (one control period in lockstep).
-        s = float(np.clip(elapsed / self.config.dt, 0.0, 1.0))
-        xb, ub = self.solver.xbar, self.solver.ubar
-        xb[:-1] += s * (xb[1:] - xb[:-1])
-        ub[:-1] += s * (ub[1:] - ub[:-1])
-        q = xb[:, 3:7]
-        q /= np.linalg.norm(q, axis=1, keepdims=True)
-
     def compute(
         self,
         estimate: StateEstimate,
@@ -140,7 +131,7 @@ class MPCController(Controller):
             qp_ms=result.qp_ms,
             iterations=result.iterations,
         )
-        self._shift_guess(dt)
+        shift_plan(self.solver.xbar, self.solver.ubar, dt, self.config.dt)
         return out
 
 

@@ -68,7 +68,7 @@ def param_layout() -> dict[str, slice]:
 P = param_layout()
 
 
-def _residual_and_constraints(
+def residual_and_constraints(
     params: VehicleParams, limits: MPCLimits, x: ca.SX, u: ca.SX | None, p: ca.SX
 ) -> tuple[ca.SX, ca.SX, ca.SX]:
     p_E, R_E, pts = ee_pose(params, x)
@@ -135,7 +135,7 @@ def build_functions(
     p = ca.SX.sym("p", NP)
     A_inv = np.linalg.inv(allocation_matrix(params.rotors))
     f = rk4(params, x, u, dt)
-    r, h_state, p_E = _residual_and_constraints(params, limits, x, u, p)
+    r, h_state, p_E = residual_and_constraints(params, limits, x, u, p)
     W = p[P["W"]] * dt
     Jx, Ju = ca.jacobian(r, x), ca.jacobian(r, u)
     WJx, WJu = ca.diag(W) @ Jx, ca.diag(W) @ Ju
@@ -160,7 +160,7 @@ def build_functions(
         ],
     )
     mapped = stage.map("fh_stage", "serial", N, [], [])
-    rN, hN, p_EN = _residual_and_constraints(params, limits, x, None, p)
+    rN, hN, p_EN = residual_and_constraints(params, limits, x, None, p)
     WN = p[P["W"]][: rN.numel()]
     JxN = ca.jacobian(rN, x)
     term = ca.Function(

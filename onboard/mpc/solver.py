@@ -40,6 +40,16 @@ class RTIResult:
         return HPIPM_STATUS.get(self.status, f"error_{self.status}")
 
 
+def shift_plan(xbar: np.ndarray, ubar: np.ndarray, elapsed: float, dt: float) -> None:
+    """Advance a plan in place by the time that passed (one control period in lockstep): the
+    next tick's linearisation point (and the acados reference's guess, ``bench mpc``)."""
+    s = float(np.clip(elapsed / dt, 0.0, 1.0))
+    xbar[:-1] += s * (xbar[1:] - xbar[:-1])
+    ubar[:-1] += s * (ubar[1:] - ubar[:-1])
+    q = xbar[:, 3:7]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+
+
 class RTISolver:
     def __init__(
         self,
