@@ -239,6 +239,16 @@ def _parser() -> argparse.ArgumentParser:
         "640x480, control-loop period jitter in realtime mode.",
     )
     twin.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    onb = bench_sub.add_parser(
+        "onboard",
+        help="the flight stack's CPU per tick and per second by component, headroom on one core",
+        description="The onboard service flying the twin in realtime with cameras and a Zenoh "
+        "subscriber, pinned to one core: CPU time of estimation, safety, MPC, L1, allocation, "
+        "publishing and camera pass-through (the twin's physics and rendering left out), and "
+        "the headroom of one core at 100 Hz.",
+    )
+    onb.add_argument("--seconds", type=float, default=30.0, help="measured flight (s)")
+    onb.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     mpc = bench_sub.add_parser(
         "mpc",
         help="MPC time per tick (linearisation + QP), one core",
@@ -503,6 +513,7 @@ COMMANDS: dict[str, tuple[str, str | None]] = {
     "bench stream": ("flyinghand.webui.streambench:run_bench_stream", "bench"),
     "bench latency": ("flyinghand.webui.bench:run_bench_latency", "bench"),
     "bench mpc": ("flyinghand.onboard.bench.mpc:run_bench_mpc", None),
+    "bench onboard": ("flyinghand.onboard.bench.onboard:run_bench_onboard", None),
     "bench drivers": ("flyinghand.onboard.hardware.bench:run_bench_drivers", None),
     "bench sitl": ("flyinghand.onboard.bench.sitl:run_bench_sitl", None),
 }
