@@ -1,6 +1,7 @@
 """``bench mpc --reference acados``: acados' SQP-RTI on the same recorded problems, beside ours."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -41,3 +42,14 @@ def test_acados_solves_the_same_problem_beside_ours_and_both_are_timed(tmp_path)
     assert f["ours_u0_force_to_converged_n_max"] < 1.0
     assert f["acados_u0_force_to_converged_n_max"] > 5.0
     assert f["acados_5it_u0_force_to_converged_n_max"] < 0.1
+
+
+def test_a_missing_acados_is_named_before_anything_flies(tmp_path):
+    cmd = [sys.executable, "-m", "flyinghand.groundstation.cli", "bench", "mpc"]
+    env = {**os.environ, "FLYINGHAND_CACHE": str(tmp_path)}  # no acados wheel in this cache
+    run = subprocess.run(
+        [*cmd, "--reference", "acados"], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert run.returncode == 2
+    assert "acados is not at" in run.stderr and "mpc.build --fetch" in run.stderr, run.stderr
+    assert "Traceback" not in run.stderr

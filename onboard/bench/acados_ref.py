@@ -45,13 +45,14 @@ from pathlib import Path
 
 import numpy as np
 from flyinghand.onboard.mpc.build import ACADOS_VERSION, acados_prefix, cache_root
+from flyinghand.shared.extras import MissingExtra
 
 REFERENCE_NAME = f"acados {ACADOS_VERSION} SQP_RTI + HPIPM (its own), AVX2 BLASFEO"
 
 
-class ReferenceUnavailable(RuntimeError):
+class ReferenceUnavailable(MissingExtra):
     """The acados wheel is not in the cache (``python -m flyinghand.onboard.mpc.build
-    --fetch`` puts it there)."""
+    --fetch`` puts it there): a missing optional part, as the CLI reports one."""
 
 
 def reference_env() -> dict[str, str]:

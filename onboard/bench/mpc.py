@@ -29,9 +29,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from flyinghand.onboard.bench.flight import TRAJECTORIES, fly
+from flyinghand.onboard.bench.flight import TRAJECTORIES, Flight, fly
 from flyinghand.onboard.mpc.config import MPCConfig
 from flyinghand.onboard.mpc.ocp import P
 from flyinghand.onboard.mpc.solver import RTISolver, shift_plan
@@ -79,14 +80,7 @@ def run_bench_mpc(args: argparse.Namespace) -> int:
 
     gc.collect()
     gc.freeze()  # the collector's pauses are not the solver's (seen: 60-400 ms spikes)
-    flight = fly(
-        params,
-        "mpc",
-        TRAJECTORIES[args.trajectory],
-        seconds=args.ticks * params.rates.control_period_s,
-        seed=args.seed,
-        on_tick=record,
-    )
+    flight = _flight(params, args, on_tick=record)
     figures = {
         "ticks": len(ticks),
         **percentiles(ticks, "solve", "ms"),
@@ -98,6 +92,13 @@ def run_bench_mpc(args: argparse.Namespace) -> int:
     }
     report("mpc", figures, args.json)
     return 0
+
+
+def _flight(params: VehicleParams, args: argparse.Namespace, **hooks: Any) -> Flight:
+    """The bench's closed-loop flight: the MPC stack on ``args``' trajectory, ticks and seed."""
+    seconds = args.ticks * params.rates.control_period_s
+    trajectory = TRAJECTORIES[args.trajectory]
+    return fly(params, "mpc", trajectory, seconds=seconds, seed=args.seed, **hooks)
 
 
 def record_problems(params: VehicleParams, args: argparse.Namespace, path: Path) -> float:
@@ -121,14 +122,7 @@ def record_problems(params: VehicleParams, args: argparse.Namespace, path: Path)
 
         solver.step = recording_step
 
-    flight = fly(
-        params,
-        "mpc",
-        TRAJECTORIES[args.trajectory],
-        seconds=args.ticks * params.rates.control_period_s,
-        seed=args.seed,
-        on_start=on_start,
-    )
+    flight = _flight(params, args, on_start=on_start)
     if flight.crashed or not x0s:
         raise RuntimeError("the recording flight crashed or never solved: no problems to replay")
     np.savez(path, x0=np.array(x0s), P=np.array(Ps), floor_idx=P["floor"].start, **guess)
@@ -177,6 +171,9 @@ def _ours(params: VehicleParams, cfg: MPCConfig) -> RTISolver:
 
 
 def _against_acados(args: argparse.Namespace, params: VehicleParams) -> int:
+    from flyinghand.onboard.bench.acados_ref import reference_env
+
+    reference_env()  # before the flight: a missing acados is said at once
     cfg = MPCConfig()
     work = Path(tempfile.mkdtemp(prefix="fh-bench-mpc-"))
     t0 = time.perf_counter()
