@@ -291,10 +291,12 @@ class VehicleLink:
         gripper: float = 0.0,
     ) -> int:
         self._seq += 1
+        stamp = self.now()
+        self.latency.sent(self._seq, stamp)
         payload = msg.encode(
             msg.EETarget(
                 seq=self._seq,
-                stamp=self.now(),
+                stamp=stamp,
                 ee_pos=ee_pos,
                 ee_quat=ee_quat,
                 gripper=gripper,

@@ -9,29 +9,49 @@ latencies (the RFC 3550 interarrival-jitter idea without its smoothing), in the 
 
 from __future__ import annotations
 
+import threading
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 from flyinghand.shared import messages as msg
 
+SENT_KEPT = 4096
+"""Targets remembered for matching acknowledgements: 80 s at 50 Hz."""
+
 
 class LatencyMonitor:
-    """Command -> acknowledgement latency (ms) over the newest ``window`` acknowledged targets."""
+    """Command -> acknowledgement latency (ms) over the newest ``window`` acknowledged targets
+    that this link sent (``sent``): the vehicle acknowledges whichever pilot's target it
+    flies, and a watching station measured another pilot's acks against its own clock
+    (11 s "command→ack" beside `flyinghand fly`, whose link had started 11 s later)."""
 
     def __init__(self, window: int = 256) -> None:
         self.samples: deque[float] = deque(maxlen=window)
         self.acks: deque[tuple[int, float]] = deque(maxlen=window)
-        """(seq, arrival s) of each newly acknowledged target, oldest first."""
+        """(seq, arrival s) of each newly acknowledged target of ours, oldest first."""
         self.total = 0
         self._last_seq = -1
+        self._sent: dict[int, float] = {}
+        self._sent_order: deque[int] = deque()
+        self._lock = threading.Lock()  # sends from the UI's threads, acks from Zenoh's
+
+    def sent(self, seq: int, stamp: float) -> None:
+        """A target this link sent: only its acknowledgement is a latency of ours."""
+        with self._lock:
+            self._sent[seq] = stamp
+            self._sent_order.append(seq)
+            while len(self._sent_order) > SENT_KEPT:
+                self._sent.pop(self._sent_order.popleft(), None)
 
     def on_state(self, state: msg.VehicleState, arrival_s: float) -> float | None:
         """Record the latency this state acknowledges (once per target); returns it in ms."""
         seq, stamp = state.target_ack_seq, state.target_ack_stamp
-        if seq <= self._last_seq or seq < 0 or not (0.0 <= stamp <= arrival_s):
-            # Seen already, none yet, or a stamp that is not ours (another ground station's
-            # clock, or a restarted link): nothing to measure.
+        with self._lock:
+            ours = self._sent.get(seq)
+        if seq <= self._last_seq or seq < 0 or ours is None or abs(ours - stamp) > 1e-9:
+            # Seen already, none yet, or not a target of ours (another pilot's, or one from
+            # before the link restarted): nothing to measure.
             return None
         self._last_seq = seq
         latency_ms = 1e3 * (arrival_s - stamp)

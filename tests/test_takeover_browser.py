@@ -83,7 +83,10 @@ def test_a_second_station_takes_over_the_vehicle_only_by_take_control():
             b.goto(_url(ground))
             b.get_by_text("you have control").wait_for(timeout=90_000)
             b.get_by_text("NOT IN CONTROL", exact=False).wait_for(timeout=20_000)
+            # The status bar agrees with the banner: the vehicle's control is elsewhere.
+            b.get_by_text("(not this station)", exact=False).wait_for(timeout=20_000)
             assert a.get_by_text("NOT IN CONTROL", exact=False).count() == 0
+            assert a.get_by_text("(not this station)", exact=False).count() == 0
             ARTIFACTS.mkdir(exist_ok=True)
             b.screenshot(path=str(ARTIFACTS / "takeover_1_second_station.png"))
 

@@ -22,6 +22,8 @@ def test_latency_counts_each_acknowledged_target_once(vehicle_state):
         return vehicle_state(mode=Mode.TRACKING, target_ack_seq=ack_seq, target_ack_stamp=ack_stamp)
 
     lat = LatencyMonitor()
+    for seq, stamp in ((2, 0.98), (3, 1.0), (4, 1.02), (5, 1.04)):
+        lat.sent(seq, stamp)
     assert lat.on_state(state(-1, -1.0), 1.0) is None  # nothing acknowledged yet
     assert lat.on_state(state(3, 1.000), 1.012) == pytest.approx(12.0)
     assert lat.on_state(state(3, 1.000), 1.022) is None  # same ack in the next state message
@@ -33,9 +35,15 @@ def test_latency_counts_each_acknowledged_target_once(vehicle_state):
     assert lat.first_ack_at_or_after(4) == pytest.approx(1.028)
     assert lat.first_ack_at_or_after(2) == pytest.approx(1.012)  # 2 was superseded by 3
     assert lat.first_ack_at_or_after(9) is None
-    # A stamp from another clock (in the future of ours) is not a latency.
-    assert lat.on_state(state(6, 5.0), 1.1) is None
+    # Another pilot's target, acknowledged by the vehicle that flies it: a seq this link never
+    # sent, or one it sent with another stamp (the other link's clock), is not a latency --
+    # also where that stamp lies in our past (a link that started later).
+    assert lat.on_state(state(6, 0.5), 1.1) is None
+    lat.sent(7, 1.09)
+    assert lat.on_state(state(7, 0.3), 1.1) is None
+    assert lat.total == 3
     lat.reset()
+    lat.sent(1, 2.0)
     assert lat.on_state(state(1, 2.0), 2.005) == pytest.approx(5.0)
 
 

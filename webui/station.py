@@ -84,6 +84,8 @@ MODE_COLOUR = {
 }
 """The mode badge's colour: red stop, amber attention, green tracking."""
 PRIMARY_PARTS = 7
+HELD_AT_CONTACT = "**tool blocked: held at the contact**"
+"""Onboard's contact guard holds the tool at a surface it was driven into (``contact.py``)."""
 HOLD = ("arm", "land", "disarm", "reset")
 """Mode requests whose button must be held (HOLD_S) to send: the ones that start or stop
 the rotors or bring the vehicle down."""
@@ -1004,8 +1006,13 @@ class GroundStation:
             self.details_line.content = ""
             return
         parts = self._status_parts(state, age, tel)
-        self.status_line.content = " · ".join(parts[:PRIMARY_PARTS])
-        self.details_line.content = " · ".join(parts[PRIMARY_PARTS:])
+        primary = parts[:PRIMARY_PARTS]
+        details = parts[PRIMARY_PARTS:]
+        if HELD_AT_CONTACT in details:  # at a glance, beside the mode: the pilot must re-aim
+            details.remove(HELD_AT_CONTACT)
+            primary.insert(2, HELD_AT_CONTACT)
+        self.status_line.content = " · ".join(primary)
+        self.details_line.content = " · ".join(details)
 
     def _status_parts(self, state, age, tel) -> list[str]:
         """The status bar: what an operator checks at a glance first, then link detail."""
@@ -1017,7 +1024,13 @@ class GroundStation:
             if state.mode is not Mode.DISARMED and state.mode is not Mode.ESTOP
             else "disarmed",
             "**LINK LOST**" if link_lost(age) else f"link {1e3 * (age or 0.0):.0f} ms",
-            "nobody has control" if holder is None else f"control: browser {holder}",
+            # The vehicle's control first: the banner says another station has it, and "control:
+            # browser 1" beside it (this station's own lease) read as the opposite.
+            f"control: {other} (not this station)"
+            if (other := self._other_station(state)) is not None
+            else f"control: browser {holder}"
+            if holder is not None
+            else "nobody has control",
             "EE ({:+.2f}, {:+.2f}, {:+.2f}) m".format(*state.ee_pos),
             f"altitude {state.base_pos[2]:.2f} m",
             battery_text(tel if isinstance(tel, msg.Telemetry) else None),
@@ -1032,7 +1045,7 @@ class GroundStation:
             parts.append(f"EE error {100 * tel.ee_error_m:.1f} cm" if tracking else "EE error –")
             parts.append(f"{tel.controller} solve {tel.solve_ms:.1f} ms" if flying else "solve –")
             if tel.contact_held:
-                parts.append("**tool blocked: held at the contact**")
+                parts.append(HELD_AT_CONTACT)
             health = link_health(tel)
             if health is not None:
                 parts.append(health)
