@@ -219,9 +219,9 @@ def _parser() -> argparse.ArgumentParser:
         "--threads", type=int, default=None, help="torch CPU threads (default: half the cores)"
     )
     ev.add_argument(
-        "--no-contact-guard",
+        "--contact-guard",
         action="store_true",
-        help="fly without onboard's contact guard (onboard/contact.py; on by default)",
+        help="fly with onboard's contact guard (onboard/contact.py; off by default)",
     )
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.add_argument("--json", metavar="PATH", help="write the summary as JSON")

@@ -7,6 +7,7 @@ import logging
 import signal
 from pathlib import Path
 
+from flyinghand.onboard.contact import ContactConfig
 from flyinghand.onboard.controllers import CONTROLLERS
 from flyinghand.onboard.service import OnboardService
 from flyinghand.onboard.stack import BACKENDS, StackConfig, build_stack
@@ -125,6 +126,12 @@ def add_onboard_args(p: argparse.ArgumentParser, *, default_clock: str = "realti
         "PID + arm IK (the paper's w/o MPC)",
     )
     p.add_argument(
+        "--contact-guard",
+        action="store_true",
+        help="hold a tool driven into a surface that does not give (onboard/contact.py; off by "
+        "default: it can latch in free flight on a vehicle whose L1 estimate swings by 10-20 N)",
+    )
+    p.add_argument(
         "--duration", type=float, default=None, help="stop after this many seconds of onboard time"
     )
     p.add_argument(
@@ -170,6 +177,7 @@ def stack_config(args: argparse.Namespace) -> StackConfig:
         cameras=not args.no_cameras,
         camera_rate_hz=args.camera_rate,
         camera_niceness=args.camera_nice,
+        contact=ContactConfig(enabled=args.contact_guard),
         vehicle_id=args.vehicle_id,
         params_path=args.params,
         hardware_config=args.config,

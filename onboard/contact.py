@@ -38,7 +38,13 @@ from flyinghand.shared.rotations import Array
 
 @dataclass(frozen=True)
 class ContactConfig:
-    enabled: bool = True
+    enabled: bool = False
+    """Off unless asked for (``--contact-guard`` on ``flyinghand-onboard``/``sim``/``eval``).
+    On by default it latched in free flight through PX4 (``tests/hardware/test_sitl.py``'s
+    circle: 1 to 5 latches in 3 of 5 runs, EE error 5-9 cm instead of 0.6-0.8): there the L1
+    estimate answers the attitude loop's lag with 10-20 N along the tool axis while the
+    reference leads by > 1 cm, the very signature of a jam in the twin, where free flight
+    stays within ±7 N. A signal that tells them apart comes first."""
     latch_push_n: float = 10.0
     """Pushback along the tool axis (N) that means the tool is blocked..."""
     latch_dwell_s: float = 0.03

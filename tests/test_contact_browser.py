@@ -32,6 +32,7 @@ HELD = "tool blocked: held at the contact"
 def test_a_watching_station_shows_the_tool_held_at_the_contact():
     endpoint = free_loopback_endpoint()
     cmd = [sys.executable, "-m", "flyinghand.groundstation.cli", "sim", "--no-cameras"]
+    cmd += ["--contact-guard"]  # opt-in (contact.py): handed on to the vehicle process
     cmd += ["--scene", "peg_in_hole", "--seed", str(SEED), "--listen", endpoint]
     sim = subprocess.Popen(
         [*cmd, "--port", str(_port()), "--token", "watch-token-123"],

@@ -132,10 +132,10 @@ def run_eval(args: argparse.Namespace) -> int:
         execute=args.execute,
         ensemble=args.ensemble,
         progress=not args.no_progress,
-        contact=ContactConfig(enabled=not args.no_contact_guard),
+        contact=ContactConfig(enabled=args.contact_guard),
     )
     figures = summary(results, time.perf_counter() - t0)
-    figures["contact_guard"] = "off" if args.no_contact_guard else "on"
+    figures["contact_guard"] = "on" if args.contact_guard else "off"
     (out / "summary.json").write_text(json.dumps(figures, indent=2))
     for r in results:
         task = ", ".join(f"{k} {v:.3f}" for k, v in r.metrics.items())
