@@ -27,7 +27,7 @@ Differences that remain (this acados is v0.2.x): no masks for one-sided bounds, 
 caller from converged solves), and stage 0 carries the 10 soft state rows too (no
 ``con_h_expr_0``; constant given x0). Its HPIPM is older than casadi's, which ours uses.
 
-Protocol (one JSON line each way, on the control socket fd given as argv[1]):
+Protocol (``child.py``: one JSON line each way, on the socket fd given as argv[1]):
 ``{"op": "load", "path": NPZ}`` the recorded problems; ``{"op": "solve", "k": K}`` tick K
 timed around ``solve()`` alone; ``{"op": "converge", "k": K, "rtis": R, "iters": I, "guess":
 NPZ}``; ``{"op": "finish", "path": NPZ}`` writes its solutions and exits.
@@ -38,12 +38,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import socket
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from flyinghand.onboard.bench.child import answer, serve_socket
 from flyinghand.onboard.mpc.build import ACADOS_VERSION, acados_prefix, cache_root
 from flyinghand.shared.extras import MissingExtra
 
@@ -300,10 +300,9 @@ class Reference:
 
 
 def main() -> None:
-    ctl = socket.socket(fileno=int(sys.argv[1]))
-    requests = ctl.makefile("r")
+    ctl, requests = serve_socket(int(sys.argv[1]))
     ref = Reference(int(sys.argv[2]), float(sys.argv[3]))
-    ctl.sendall(json.dumps({"build_s": ref.build_s, "name": REFERENCE_NAME}).encode() + b"\n")
+    answer(ctl, {"build_s": ref.build_s, "name": REFERENCE_NAME})  # the greeting: built
     for line in requests:
         req = json.loads(line)
         op = req["op"]
@@ -320,7 +319,7 @@ def main() -> None:
             reply = {"ok": True}
         else:
             reply = {"error": f"unknown op {op!r}"}
-        ctl.sendall(json.dumps(reply).encode() + b"\n")
+        answer(ctl, reply)
         if op == "finish":
             return
 

@@ -21,17 +21,14 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import os
-import socket
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from flyinghand.onboard.bench.child import ChildProcess
 from flyinghand.onboard.bench.flight import TRAJECTORIES, Flight, fly
 from flyinghand.onboard.mpc.config import MPCConfig
 from flyinghand.onboard.mpc.ocp import P
@@ -129,41 +126,15 @@ def record_problems(params: VehicleParams, args: argparse.Namespace, path: Path)
     return params.rates.control_period_s
 
 
-class AcadosChild:
+class AcadosChild(ChildProcess):
     """The reference solver's process (``acados_ref.py``), on this process's core."""
 
     def __init__(self, iter_max: int, elapsed: float) -> None:
         from flyinghand.onboard.bench.acados_ref import reference_env
 
-        self._ctl, theirs = socket.socketpair()
-        self._replies = self._ctl.makefile("r")
-        cmd = [sys.executable, "-m", "flyinghand.onboard.bench.acados_ref"]
-        cmd += [str(theirs.fileno()), str(iter_max), repr(elapsed)]
-        self.proc = subprocess.Popen(cmd, env=reference_env(), pass_fds=(theirs.fileno(),))
-        theirs.close()
-        self.hello = self._read()
-
-    def _read(self) -> dict:
-        line = self._replies.readline()
-        if not line:
-            code = self.proc.wait(timeout=30)
-            raise RuntimeError(f"the acados reference exited ({code}); its output is above")
-        return json.loads(line)
-
-    def call(self, **request) -> dict:
-        self._ctl.sendall(json.dumps(request).encode() + b"\n")
-        reply = self._read()
-        if "error" in reply:
-            raise RuntimeError(f"acados reference: {reply['error']}")
-        return reply
-
-    def close(self) -> None:
-        self._ctl.close()
-        try:
-            self.proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+        module, args = "flyinghand.onboard.bench.acados_ref", (str(iter_max), repr(elapsed))
+        super().__init__(module, args, what="the acados reference", env=reference_env())
+        self.hello = self.read()  # sent once it is built (or loaded from the cache)
 
 
 def _ours(params: VehicleParams, cfg: MPCConfig) -> RTISolver:
@@ -188,7 +159,7 @@ def _against_acados(args: argparse.Namespace, params: VehicleParams) -> int:
     try:
         for name, cap in caps.items():
             children[name] = AcadosChild(cap, elapsed)
-            children[name].call(op="load", path=str(work / "problems.npz"))
+            children[name].call({"op": "load", "path": str(work / "problems.npz")})
         ours = _ours(params, cfg)
         ours.xbar[:] = d["x_guess"]
         ours.ubar[:] = d["u_guess"]
@@ -217,7 +188,7 @@ def _against_acados(args: argparse.Namespace, params: VehicleParams) -> int:
             shift_plan(ours.xbar, ours.ubar, elapsed, cfg.dt)
 
         def reference_tick(name: str, k: int) -> None:
-            r = children[name].call(op="solve", k=k)
+            r = children[name].call({"op": "solve", "k": k})
             ms[name][k], iters[name][k] = r["ms"], r["iters"]
             internal[name][k] = r["internal_ms"]
             refused[name] += not r["ok"]
@@ -237,7 +208,7 @@ def _against_acados(args: argparse.Namespace, params: VehicleParams) -> int:
         converged = _converged(params, cfg, children["acados"], x0s, Ps, guesses, work)
         theirs = {}
         for name, child in children.items():
-            child.call(op="finish", path=str(work / f"{name}.npz"))
+            child.call({"op": "finish", "path": str(work / f"{name}.npz")})
             theirs[name] = np.load(work / f"{name}.npz")
     finally:
         for child in children.values():
@@ -291,12 +262,15 @@ def _converged(
         solver.params[:] = Ps[k]
         for _ in range(CONVERGE_RTIS):
             solver.step(x0s[k])
+        guess = str(work / f"guess{k}.npz")
         theirs = child.call(
-            op="converge",
-            k=k,
-            rtis=CONVERGE_RTIS,
-            iters=CONVERGE_QP_ITERS,
-            guess=str(work / f"guess{k}.npz"),
+            {
+                "op": "converge",
+                "k": k,
+                "rtis": CONVERGE_RTIS,
+                "iters": CONVERGE_QP_ITERS,
+                "guess": guess,
+            }
         )
         u0, ee = np.array(theirs["u0"]), np.array(theirs["ee"])
         out.append((k, solver.ubar[0].copy(), u0, solver.ee_pred.copy(), ee))

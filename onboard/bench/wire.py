@@ -14,8 +14,8 @@ machine added its own jitter of ~100 ms). It is a process of its own, not a thre
 bench's: as a thread it had to take the bench's GIL for every packet, and a normal-priority
 thread holding it (the observer decoding states) made packets leave 39 ms late at p99 in one CI
 run; alone in its process it needs nothing another thread holds. The bench sets the faults and
-reads the counts over a control socket; ``close`` stops it. ``take_lateness`` says how late
-packets left against their due time, i.e. how faithful the emulation was.
+reads the counts over a control socket (``child.py``); ``close`` stops it. ``take_lateness``
+says how late packets left against their due time, i.e. how faithful the emulation was.
 """
 
 from __future__ import annotations
@@ -27,15 +27,14 @@ import json
 import os
 import random
 import select
-import socket
 import struct
-import subprocess
 import sys
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 
+from flyinghand.onboard.bench.child import ChildProcess, answer, serve_socket
 from flyinghand.shared.realtime import take_realtime_priority
 
 TUNSETIFF = 0x400454CA
@@ -80,17 +79,16 @@ class Relay:
     """The wire itself, run by ``python -m flyinghand.onboard.bench.wire`` (``FaultWire``
     starts it): packets between TUN fds ``a`` and ``b``, requests on ``control``."""
 
-    def __init__(self, a: int, b: int, control: socket.socket, seed: int) -> None:
+    def __init__(self, control: int, a: int, b: int, seed: int) -> None:
         self.faults = Faults()
         self.counts = {a: WireCounts(), b: WireCounts()}
         self._peer = {a: b, b: a}
-        self._control = control
+        self._control, self._requests = serve_socket(control)
         self._rng = random.Random(seed)
         self._queue: list[tuple[float, int, int, bytes]] = []  # (due, seq, out fd, packet)
         self._last_due = {a: 0.0, b: 0.0}
         self._seq = 0
         self._late: deque[float] = deque(maxlen=500_000)
-        self._requests = control.makefile("r")
 
     def _arrive(self, fd: int, packet: bytes, now: float) -> None:
         f, c = self.faults, self.counts[fd]
@@ -107,13 +105,11 @@ class Relay:
         heapq.heappush(self._queue, (due, self._seq, out, packet))
 
     def _answer(self) -> bool:
-        """Serve one request from the bench; False when it is gone or asks to stop."""
+        """Serve one request from the bench; False when it has closed its end (stop)."""
         line = self._requests.readline()
         if not line:
             return False
         req = json.loads(line)
-        if req.get("op") == "close":
-            return False
         if req.get("op") == "faults":
             self.faults = Faults(**req["faults"])
             reply: object = None
@@ -122,7 +118,7 @@ class Relay:
         else:  # take_lateness
             reply = list(self._late)
             self._late.clear()
-        self._control.sendall(json.dumps(reply).encode() + b"\n")
+        answer(self._control, reply)
         return True
 
     def run(self) -> None:
@@ -174,52 +170,27 @@ class FaultWire:
     its own (``Relay``); set ``faults`` fields at any time."""
 
     def __init__(self, a: int, b: int, *, seed: int = 0) -> None:
-        self._ctl, theirs = socket.socketpair()
-        self._replies = self._ctl.makefile("r")
-        cmd = [sys.executable, "-m", __name__, str(a), str(b), str(theirs.fileno()), str(seed)]
-        self._proc = subprocess.Popen(cmd, pass_fds=(a, b, theirs.fileno()))
-        theirs.close()
-        self._fds = (a, b)
-        self.faults = RemoteFaults(self._call)
-
-    def _call(self, request: dict) -> object:
-        try:
-            self._ctl.sendall(json.dumps(request).encode() + b"\n")
-            line = self._replies.readline()
-        except OSError as e:
-            raise RuntimeError(f"the fault wire is gone: {e}") from e
-        if not line:
-            raise RuntimeError(f"the fault wire is gone (exit status {self._proc.poll()})")
-        return json.loads(line)
+        self._relay = ChildProcess(
+            __name__, (str(a), str(b), str(seed)), what="the fault wire", pass_fds=(a, b)
+        )
+        self.faults = RemoteFaults(self._relay.call)
 
     @property
     def counts(self) -> dict[int, WireCounts]:
         """Packets per input fd so far."""
-        got = self._call({"op": "counts"})
-        assert isinstance(got, dict)
+        got = self._relay.call({"op": "counts"})
         return {int(fd): WireCounts(**c) for fd, c in got.items()}
 
     def take_lateness(self) -> list[float]:
         """Seconds each packet left after its due time, since the last call."""
-        got = self._call({"op": "take_lateness"})
-        assert isinstance(got, list)
-        return got
+        return self._relay.call({"op": "take_lateness"})
 
     def close(self) -> None:
-        with contextlib.suppress(OSError):
-            self._ctl.sendall(b'{"op": "close"}\n')
-        try:
-            self._proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait(timeout=5)
-        self._replies.close()
-        self._ctl.close()
+        self._relay.close(timeout_s=5)
 
 
 def main() -> None:
-    a, b, control, seed = map(int, sys.argv[1:5])
-    Relay(a, b, socket.socket(fileno=control), seed).run()
+    Relay(*map(int, sys.argv[1:5])).run()
 
 
 if __name__ == "__main__":
