@@ -9,6 +9,7 @@ control list (``acl.py``); a peer whose certificate is missing, foreign or expir
 from __future__ import annotations
 
 import json
+import socket
 from dataclasses import dataclass
 from typing import Literal
 
@@ -113,3 +114,10 @@ def open_session(cfg: TransportConfig) -> zenoh.Session:
         return zenoh.open(zenoh_config(cfg))
     except zenoh.ZError as exc:
         raise TransportConfigError(f"could not open a Zenoh session with {cfg}: {exc}") from exc
+
+
+def free_loopback_endpoint() -> str:
+    """A Zenoh endpoint on a port that is free on 127.0.0.1 now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"

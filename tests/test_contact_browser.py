@@ -16,8 +16,7 @@ from flyinghand.groundstation.fly import LinkRunner
 from flyinghand.groundstation.link import VehicleLink
 from flyinghand.groundstation.pilots import scripted_pilot
 from flyinghand.onboard.twin.tasks import make_task
-from flyinghand.shared.transport import TransportConfig
-from flyinghand.webui.app import free_loopback_endpoint
+from flyinghand.shared.transport import TransportConfig, free_loopback_endpoint
 from flyinghand.webui.browser import launch_chromium
 from test_contact import Aside
 from test_takeover_browser import _port, _url

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
-from flyinghand.webui.app import free_loopback_endpoint
+from flyinghand.shared.transport import free_loopback_endpoint
 from flyinghand.webui.browser import launch_chromium
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"

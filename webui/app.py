@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,7 +21,11 @@ from flyinghand.groundstation.lease import check_token, new_token
 from flyinghand.groundstation.link import VehicleLink, add_link_args, link_transport
 from flyinghand.onboard.app import onboard_argv
 from flyinghand.shared.keys import Keys
-from flyinghand.shared.transport import DEFAULT_ENDPOINT, DEFAULT_SECURE_ENDPOINT
+from flyinghand.shared.transport import (
+    DEFAULT_ENDPOINT,
+    DEFAULT_SECURE_ENDPOINT,
+    free_loopback_endpoint,
+)
 from flyinghand.shared.vehicle import DEFAULT_PARAMS_PATH, load_vehicle_params
 
 if TYPE_CHECKING:  # (imported where used: viser is slow to import)
@@ -189,13 +192,6 @@ def run_ground(args: argparse.Namespace) -> int:
 def onboard_command(*options: str) -> list[str]:
     """The onboard service as a child process of this Python, with ``options``."""
     return [sys.executable, "-m", "flyinghand.onboard.cli", *options]
-
-
-def free_loopback_endpoint() -> str:
-    """A Zenoh endpoint on a port that is free on 127.0.0.1 now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 @contextlib.contextmanager

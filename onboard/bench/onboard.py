@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -43,7 +42,7 @@ from flyinghand.shared import messages as msg
 from flyinghand.shared.benchreport import percentiles, report
 from flyinghand.shared.messages import Mode
 from flyinghand.shared.realtime import freeze_startup_heap, take_realtime_priority
-from flyinghand.shared.transport import TransportConfig, open_session
+from flyinghand.shared.transport import TransportConfig, free_loopback_endpoint, open_session
 from flyinghand.shared.vehicle import load_vehicle_params
 
 LOOP_PARTS = (
@@ -175,16 +174,10 @@ class _Messages:
         return getattr(msg, name)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run_bench_onboard(args: argparse.Namespace) -> int:
     params = load_vehicle_params()
     core = sorted(os.sched_getaffinity(0))[0]
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = free_loopback_endpoint()
     session = open_session(TransportConfig(listen=(endpoint,)))
     cfg = StackConfig(start="hover", cameras=True, publisher_priority=DEFAULT_RT_PRIORITY - 1)
     service = build_stack(cfg, params=params, session=session)
