@@ -33,16 +33,15 @@ class LatencyMonitor:
         self.total = 0
         self._last_seq = -1
         self._sent: dict[int, float] = {}
-        self._sent_order: deque[int] = deque()
+        """stamp by seq of the targets this link sent, oldest first (seqs only grow)."""
         self._lock = threading.Lock()  # sends from the UI's threads, acks from Zenoh's
 
     def sent(self, seq: int, stamp: float) -> None:
         """A target this link sent: only its acknowledgement is a latency of ours."""
         with self._lock:
             self._sent[seq] = stamp
-            self._sent_order.append(seq)
-            while len(self._sent_order) > SENT_KEPT:
-                self._sent.pop(self._sent_order.popleft(), None)
+            if len(self._sent) > SENT_KEPT:
+                del self._sent[next(iter(self._sent))]
 
     def on_state(self, state: msg.VehicleState, arrival_s: float) -> float | None:
         """Record the latency this state acknowledges (once per target); returns it in ms."""

@@ -1007,12 +1007,10 @@ class GroundStation:
             return
         parts = self._status_parts(state, age, tel)
         primary = parts[:PRIMARY_PARTS]
-        details = parts[PRIMARY_PARTS:]
-        if HELD_AT_CONTACT in details:  # at a glance, beside the mode: the pilot must re-aim
-            details.remove(HELD_AT_CONTACT)
-            primary.insert(2, HELD_AT_CONTACT)
+        if isinstance(tel, msg.Telemetry) and tel.contact_held:
+            primary.insert(2, HELD_AT_CONTACT)  # at a glance, beside the mode: re-aim the tool
         self.status_line.content = " · ".join(primary)
-        self.details_line.content = " · ".join(details)
+        self.details_line.content = " · ".join(parts[PRIMARY_PARTS:])
 
     def _status_parts(self, state, age, tel) -> list[str]:
         """The status bar: what an operator checks at a glance first, then link detail."""
@@ -1044,8 +1042,6 @@ class GroundStation:
             tracking = state.mode in (Mode.TRACKING, Mode.HOLD)
             parts.append(f"EE error {100 * tel.ee_error_m:.1f} cm" if tracking else "EE error –")
             parts.append(f"{tel.controller} solve {tel.solve_ms:.1f} ms" if flying else "solve –")
-            if tel.contact_held:
-                parts.append(HELD_AT_CONTACT)
             health = link_health(tel)
             if health is not None:
                 parts.append(health)
