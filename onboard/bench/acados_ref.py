@@ -174,13 +174,17 @@ class Reference:
         import casadi as ca
         from flyinghand.onboard.mpc import model
         from flyinghand.onboard.mpc.config import MPCConfig
+        from flyinghand.onboard.mpc.ocp import box_bounds
         from flyinghand.onboard.mpc.solver import shift_plan
         from flyinghand.shared.vehicle import load_vehicle_params
 
+        cfg = MPCConfig()
         self._shift_plan = shift_plan
-        self.solver, self.build_s = _build(MPCConfig().iter_max)  # the cap: set below
+        self.solver, self.build_s = _build(cfg.iter_max)  # the cap: set below
         params = load_vehicle_params()
-        self.N, self.dt = MPCConfig().N, MPCConfig().dt
+        self.N, self.dt = cfg.N, cfg.dt
+        self._box_lo = box_bounds(cfg.limits)[0]
+        """The state boxes' lower bounds; the floor row's is set per tick (``_lbx``)."""
         self.elapsed = elapsed
         """Time between recorded ticks (s): the guess is shifted by it, as the controller's."""
         xs = ca.SX.sym("x", model.NX)
@@ -191,7 +195,7 @@ class Reference:
         self._gear = params.base.gear_height
         self._th = model.IDX_TH
         s = self.solver
-        s.options_set("qp_mu0", 1e3)
+        s.options_set("qp_mu0", cfg.mu0)
         s.options_set("warm_start_first_qp", 1)
         self._opts_set = s.shared_lib.ocp_nlp_solver_opts_set
         self._opts_set.argtypes = [ctypes.c_void_p] * 4
@@ -248,10 +252,7 @@ class Reference:
         return lo, hi
 
     def _lbx(self, floor: float) -> np.ndarray:
-        from flyinghand.onboard.mpc import ocp
-        from flyinghand.onboard.mpc.config import MPCConfig
-
-        lo, _ = ocp.box_bounds(MPCConfig().limits)
+        lo = self._box_lo.copy()
         lo[-1] = floor + self._gear
         return lo
 

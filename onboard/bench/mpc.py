@@ -193,7 +193,7 @@ def _against_acados(args: argparse.Namespace, params: VehicleParams) -> int:
             internal[name][k] = r["internal_ms"]
             refused[name] += not r["ok"]
 
-        order = [lambda k: ours_tick(k)] + [(lambda k, n=n: reference_tick(n, k)) for n in caps]
+        order = [ours_tick] + [(lambda k, n=n: reference_tick(n, k)) for n in caps]
         gc.collect()
         gc.freeze()
         gc.disable()  # no collector pause inside any timing

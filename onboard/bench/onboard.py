@@ -127,12 +127,11 @@ def _thread_part(name: str) -> str:
     return "zenoh_runtime"
 
 
-def _instrument(service, prof: CallProfile) -> None:
+def _instrument(svc, prof: CallProfile) -> None:
     """Wrap the service's parts in ``prof`` (instance attributes shadow the methods)."""
-    svc = service
-    for name in ("_device_faults", "_drain_inbox", "_failsafes", "_finish_takeoff"):
+    safety = ("_device_faults", "_drain_inbox", "_failsafes", "_finish_takeoff", "_guard_contact")
+    for name in safety:
         setattr(svc, name, prof.wrap("safety", getattr(svc, name)))
-    svc._guard_contact = prof.wrap("safety", svc._guard_contact)
     svc._update_goal = prof.wrap("reference", svc._update_goal)
     svc.shaper.step = prof.wrap("reference", svc.shaper.step)
     svc._publish = prof.wrap("publishing", svc._publish)
@@ -272,8 +271,9 @@ def _budget(per_tick, loop_ns, before, after, wall, frames, clock) -> dict[str, 
     for tid, (name, ns) in after.items():
         if tid == main or tid not in before:
             continue
-        threads[_thread_part(name)] += (ns - before[tid][1]) / 1e6
-        if _thread_part(name) == "zenoh_runtime":
+        part = _thread_part(name)
+        threads[part] += (ns - before[tid][1]) / 1e6
+        if part == "zenoh_runtime":
             runtime_names.add(name.rstrip("0123456789-"))
     per_s = {p: float(parts[p].sum()) / wall for p in LOOP_PARTS}
     per_s["loop_other"] = float(rest.sum()) / wall
